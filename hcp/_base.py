@@ -1,0 +1,199 @@
+"""What every conformal classifier shares: probabilities in, label mapping, JSON persistence."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+from sklearn.base import BaseEstimator
+from sklearn.exceptions import NotFittedError
+
+from hcp._validation import check_labels, check_n_classes, check_probabilities
+from hcp.calibration import run_stages
+
+FORMAT_VERSION = 1
+
+
+def _encode(value: Any) -> Any:
+    """JSON-safe form: arrays keep their dtype, non-finite floats become strings."""
+    if isinstance(value, np.ndarray):
+        return {"__ndarray__": [_encode(v) for v in value.tolist()], "dtype": value.dtype.str}
+    if isinstance(value, np.generic):
+        return _encode(value.item())
+    if isinstance(value, float) and not np.isfinite(value):
+        return {"__float__": repr(value)}
+    if isinstance(value, dict):
+        if all(isinstance(k, str) for k in value):
+            return {k: _encode(v) for k, v in value.items()}
+        return {"__items__": [[_encode(k), _encode(v)] for k, v in value.items()]}
+    if isinstance(value, list | tuple):
+        return [_encode(v) for v in value]
+    return value
+
+
+def _decode(value: Any) -> Any:
+    if isinstance(value, dict):
+        if "__ndarray__" in value:
+            return np.array(_decode(value["__ndarray__"]), dtype=np.dtype(value["dtype"]))
+        if "__float__" in value:
+            return float(value["__float__"])
+        if "__items__" in value:
+            return {_decode(k): _decode(v) for k, v in value["__items__"]}
+        return {k: _decode(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_decode(v) for v in value]
+    return value
+
+
+class ConformalClassifierMixin(BaseEstimator):
+    """Base of the conformal classifiers: validation, label mapping, ``predict``, persistence.
+
+    Subclasses define ``_stages(n_classes)`` (their calibration, see :mod:`hcp.calibration`),
+    ``_sets_from_probabilities(P)`` and ``_fitted_attributes``.
+    """
+
+    _fitted_attributes: tuple[str, ...] = ()
+
+    # -- probabilities and labels --------------------------------------------------------
+    def _probabilities(self, X: Any) -> np.ndarray:
+        if self.estimator is None:
+            return check_probabilities(X, "X")
+        if not hasattr(self.estimator, "predict_proba"):
+            raise TypeError("estimator: must have a predict_proba method (or pass None)")
+        return check_probabilities(self.estimator.predict_proba(X), "estimator.predict_proba(X)")
+
+    def _label_indices(self, y: Any, n_classes: int, n_rows: int) -> np.ndarray:
+        if self.estimator is None:
+            return check_labels(y, n_classes, n_rows, name="y")
+        classes = np.asarray(self.estimator.classes_)
+        y = np.asarray(y)
+        if y.ndim != 1 or y.shape[0] != n_rows:
+            raise ValueError(f"y: expected {n_rows} labels, got shape {y.shape}")
+        index = np.searchsorted(classes, y)
+        index = np.clip(index, 0, classes.shape[0] - 1)
+        unknown = classes[index] != y
+        if unknown.any():
+            first = int(np.flatnonzero(unknown)[0])
+            raise ValueError(
+                f"y: label {y[first]!r} at index {first} is not among estimator.classes_"
+            )
+        return index.astype(np.int64)
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "n_classes_"):
+            raise NotFittedError(
+                f"This {type(self).__name__} instance is not fitted yet; call fit(X, y) first."
+            )
+
+    def _fitted_probabilities(self, X: Any) -> np.ndarray:
+        self._check_fitted()
+        probabilities = self._probabilities(X)
+        check_n_classes(probabilities, self.n_classes_)
+        return probabilities
+
+    # -- fit / predict ---------------------------------------------------------------------
+    def _start_fit(self, n_classes: int) -> None:
+        """Reset learned state; subclasses validate their parameters here."""
+        self.n_classes_ = n_classes
+        self.classes_ = (
+            np.arange(n_classes) if self.estimator is None else np.asarray(self.estimator.classes_)
+        )
+
+    def fit(self, X: Any, y: Any) -> ConformalClassifierMixin:
+        """Calibrate on held-out data.
+
+        Parameters
+        ----------
+        X : (n, K) probabilities if ``estimator`` is None, else the estimator's input.
+        y : (n,) labels (class indices, or ``estimator.classes_`` values).
+
+        Returns
+        -------
+        self
+        """
+        probabilities = self._probabilities(X)
+        labels = self._label_indices(y, probabilities.shape[1], probabilities.shape[0])
+        self._start_fit(probabilities.shape[1])
+        self.n_calibration_ = int(labels.shape[0])
+        run_stages(self._stages(probabilities.shape[1]), probabilities, labels)
+        return self
+
+    def predict_set(self, X: Any) -> np.ndarray:
+        """Prediction sets as a ``(n, K)`` boolean array (column j = ``classes_[j]``)."""
+        return self._sets_from_probabilities(self._fitted_probabilities(X))
+
+    def predict(self, X: Any) -> np.ndarray:
+        """The base model's point prediction (argmax), in ``classes_`` values."""
+        return self.classes_[np.argmax(self._fitted_probabilities(X), axis=1)]
+
+    # -- persistence -------------------------------------------------------------------------
+    def to_json(self) -> str:
+        """Serialize parameters and fitted state to JSON (no pickle; ``estimator`` is not saved).
+
+        A round trip through :meth:`from_json` reproduces the prediction sets bit for bit.
+        """
+        self._check_fitted()
+        params = {k: v for k, v in self.get_params(deep=False).items() if k != "estimator"}
+        fitted = {name: getattr(self, name) for name in self._fitted_attributes}
+        payload = {
+            "format": "hcp-conformal",
+            "version": FORMAT_VERSION,
+            "class": type(self).__name__,
+            "params": _encode(params),
+            "fitted": _encode(fitted),
+        }
+        return json.dumps(payload, allow_nan=False)
+
+    @classmethod
+    def from_json(cls, text: str, estimator: Any = None) -> ConformalClassifierMixin:
+        """Rebuild a fitted estimator from :meth:`to_json` output (optionally re-attaching the
+        base ``estimator``)."""
+        try:
+            payload = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"text: not valid JSON ({error})") from None
+        if not isinstance(payload, dict) or payload.get("format") != "hcp-conformal":
+            raise ValueError("text: not an hcp calibration file (missing format 'hcp-conformal')")
+        if payload.get("class") != cls.__name__:
+            raise ValueError(
+                f"text: holds a {payload.get('class')}, not a {cls.__name__}; "
+                "use hcp.load_json to dispatch on the class"
+            )
+        params = _decode(payload["params"])
+        model = cls(estimator=estimator, **params)
+        for name, value in _decode(payload["fitted"]).items():
+            setattr(model, name, value)
+        return model
+
+
+def load_json(text: str, estimator: Any = None) -> ConformalClassifierMixin:
+    """Load any hcp conformal classifier saved with ``to_json``.
+
+    Examples
+    --------
+    >>> import numpy as np, hcp
+    >>> P = np.array([[0.8, 0.2], [0.3, 0.7], [0.6, 0.4]])
+    >>> model = hcp.SplitConformalClassifier(alpha=0.5).fit(P, [0, 1, 0])
+    >>> type(hcp.load_json(model.to_json())).__name__
+    'SplitConformalClassifier'
+    """
+    from hcp.class_conditional import ClassConditionalConformalClassifier
+    from hcp.hierarchical import HierarchicalConformalClassifier
+    from hcp.split import SplitConformalClassifier
+
+    classes = {
+        c.__name__: c
+        for c in (
+            SplitConformalClassifier,
+            ClassConditionalConformalClassifier,
+            HierarchicalConformalClassifier,
+        )
+    }
+    try:
+        name = json.loads(text).get("class")
+    except (json.JSONDecodeError, AttributeError):
+        raise ValueError("text: not an hcp calibration file") from None
+    if name not in classes:
+        raise ValueError(f"text: unknown estimator class {name!r}")
+    return classes[name].from_json(text, estimator=estimator)

@@ -1,0 +1,73 @@
+"""Calibration as a sequence of exact selection stages — shared by in-memory, streaming and
+distributed fitting, so all three give bit-identical thresholds by construction.
+
+Every estimator describes its calibration as stages. A stage turns probability rows and labels
+into ``(scores, groups, tally)``: float64 scores, the group (usually a class) each score belongs
+to, and optional integer counts to be summed over all rows. Once every row has been seen, the
+stage is told the per-group counts (and tally) and answers the 1-based rank wanted in each group
+(through :func:`hcp.quantile.conformal_rank`); the k-th smallest score per group is then selected
+— by :func:`hcp.quantile.kth_smallest_by_group` in memory, by an exact multi-pass radix selection
+when streaming — and handed back to the stage, which stores the estimator's fitted attributes.
+A later stage may depend on an earlier one (HCP's semantic level needs the geometric thresholds).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+from hcp.quantile import kth_smallest_by_group
+
+__all__ = ["CalibrationStage", "run_stages"]
+
+
+class CalibrationStage(ABC):
+    """One exact selection problem of an estimator's calibration.
+
+    Attributes
+    ----------
+    n_groups : int
+        Number of groups whose k-th smallest score is selected.
+    tally_size : int
+        Length of the integer tally summed over all rows (0 if unused).
+    """
+
+    n_groups: int = 1
+    tally_size: int = 0
+
+    @abstractmethod
+    def score_rows(
+        self, probabilities: np.ndarray, labels: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Scores (float64), groups (negative = unused; ``None`` = all in group 0), tally."""
+
+    @abstractmethod
+    def ranks(self, counts: np.ndarray, tally: np.ndarray | None) -> np.ndarray:
+        """1-based rank per group (0 = do not select, > count = ``+inf``)."""
+
+    @abstractmethod
+    def finish(
+        self, thresholds: np.ndarray, counts: np.ndarray, tally: np.ndarray | None
+    ) -> None:
+        """Store the fitted attributes from the selected thresholds."""
+
+
+def group_counts(groups: np.ndarray | None, n_rows: int, n_groups: int) -> np.ndarray:
+    """Rows per group (a ``None`` groups array means every row is in group 0)."""
+    if groups is None:
+        counts = np.zeros(n_groups, dtype=np.int64)
+        counts[0] = n_rows
+        return counts
+    used = groups[groups >= 0] if (groups < 0).any() else groups
+    return np.bincount(used, minlength=n_groups)[:n_groups].astype(np.int64)
+
+
+def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray) -> None:
+    """Run an estimator's calibration stages on rows held in memory."""
+    for stage in stages:
+        scores, groups, tally = stage.score_rows(probabilities, labels)
+        counts = group_counts(groups, scores.shape[0], stage.n_groups)
+        ranks = stage.ranks(counts, tally)
+        thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups)
+        stage.finish(thresholds, counts, tally)

@@ -1,0 +1,98 @@
+"""Class-conditional conformal prediction (CCCP): one threshold per class."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hcp._base import ConformalClassifierMixin
+from hcp._label_scores import check_score, sets_from_thresholds, true_label_scores
+from hcp._validation import check_class_alpha
+from hcp.calibration import CalibrationStage
+from hcp.quantile import conformal_ranks
+
+__all__ = ["ClassConditionalConformalClassifier"]
+
+
+class _PerClassStage(CalibrationStage):
+    def __init__(self, model, params: dict, alphas: np.ndarray):
+        self.model, self.params, self.alphas = model, params, alphas
+        self.n_groups = alphas.shape[0]
+
+    def score_rows(self, probabilities, labels):
+        scores = true_label_scores(self.model.score, self.params, probabilities, labels)
+        return scores, labels, None
+
+    def ranks(self, counts, tally):
+        return conformal_ranks(counts, self.alphas)
+
+    def finish(self, thresholds, counts, tally):
+        self.model.thresholds_ = thresholds
+        self.model.class_counts_ = counts
+
+
+class ClassConditionalConformalClassifier(ConformalClassifierMixin):
+    """Class-conditional conformal classifier: ``P(y in C(x) | Y = y) >= 1 - alpha_y``.
+
+    Each class gets its own conformal threshold from the calibration rows of that class
+    (:func:`hcp.quantile.class_conditional_quantiles`); a class absent from calibration gets
+    ``+inf`` (always in the set), which keeps the guarantee honest rather than dropping the class.
+
+    Parameters
+    ----------
+    estimator : object with ``predict_proba`` or None
+        A fitted classifier. ``None`` means ``X`` already holds ``(n, K)`` probabilities.
+    alpha : float or array of length K
+        Target error rate per class, in (0, 1).
+    score : {"lac", "aps", "raps", "topk"}
+        Conformity score (see :mod:`hcp.scores`).
+    score_params : dict or None
+        Extra score arguments (see :class:`hcp.SplitConformalClassifier`).
+
+    Attributes
+    ----------
+    thresholds_ : ndarray of shape (K,)
+        Per-class thresholds (``inf`` for classes with too few calibration rows).
+    alpha_ : ndarray of shape (K,)
+        The per-class error rates used.
+    class_counts_ : ndarray of shape (K,)
+        Calibration rows per class.
+    classes_, n_classes_, n_calibration_
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from hcp import ClassConditionalConformalClassifier
+    >>> P = np.array([[0.9, 0.1], [0.8, 0.2], [0.4, 0.6], [0.3, 0.7]])
+    >>> model = ClassConditionalConformalClassifier(alpha=0.5).fit(P, [0, 0, 1, 1])
+    >>> model.thresholds_.round(2).tolist()
+    [0.2, 0.4]
+    >>> model.predict_set([[0.7, 0.3]]).tolist()
+    [[False, False]]
+    """
+
+    _fitted_attributes = (
+        "thresholds_", "alpha_", "class_counts_", "classes_", "n_classes_", "n_calibration_"
+    )
+
+    def __init__(
+        self,
+        estimator: Any = None,
+        alpha: Any = 0.1,
+        score: str = "lac",
+        score_params: dict | None = None,
+    ):
+        self.estimator = estimator
+        self.alpha = alpha
+        self.score = score
+        self.score_params = score_params
+
+    def _stages(self, n_classes: int):
+        params = check_score(self.score, self.score_params)
+        self.alpha_ = check_class_alpha(self.alpha, n_classes)
+        return [_PerClassStage(self, params, self.alpha_)]
+
+    def _sets_from_probabilities(self, probabilities: np.ndarray) -> np.ndarray:
+        params = check_score(self.score, self.score_params)
+        return sets_from_thresholds(self.score, params, probabilities, self.thresholds_)

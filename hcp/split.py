@@ -1,0 +1,94 @@
+"""Split conformal prediction (SCP): one threshold for all classes, marginal coverage."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hcp._base import ConformalClassifierMixin
+from hcp._label_scores import check_score, sets_from_thresholds, true_label_scores
+from hcp._validation import check_alpha
+from hcp.calibration import CalibrationStage
+from hcp.quantile import conformal_rank
+
+__all__ = ["SplitConformalClassifier"]
+
+
+class _MarginalStage(CalibrationStage):
+    n_groups = 1
+
+    def __init__(self, model: SplitConformalClassifier, params: dict, alpha: float):
+        self.model, self.params, self.alpha = model, params, alpha
+
+    def score_rows(self, probabilities, labels):
+        return true_label_scores(self.model.score, self.params, probabilities, labels), None, None
+
+    def ranks(self, counts, tally):
+        return np.array([conformal_rank(int(counts[0]), self.alpha)])
+
+    def finish(self, thresholds, counts, tally):
+        self.model.threshold_ = float(thresholds[0])
+
+
+class SplitConformalClassifier(ConformalClassifierMixin):
+    """Standard split conformal classifier: ``P(y in C(x)) >= 1 - alpha`` marginally.
+
+    One threshold ``q`` is the conformal quantile (:func:`hcp.quantile.conformal_quantile`) of
+    the calibration rows' true-label scores; the set of a new row is ``{y : s(x, y) <= q}``.
+
+    Parameters
+    ----------
+    estimator : object with ``predict_proba`` or None
+        A fitted classifier. ``None`` means ``X`` already holds ``(n, K)`` probabilities.
+    alpha : float
+        Target error rate in (0, 1).
+    score : {"lac", "aps", "raps", "topk"}
+        Conformity score (see :mod:`hcp.scores`).
+    score_params : dict or None
+        Extra score arguments: ``randomized``/``random_state`` (aps, raps), ``penalty``/``k_reg``
+        (raps).
+
+    Attributes
+    ----------
+    threshold_ : float
+        Calibrated score threshold (``inf`` if there are too few calibration rows).
+    classes_ : ndarray
+        Class labels, column order of the sets.
+    n_classes_ : int
+    n_calibration_ : int
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from hcp import SplitConformalClassifier
+    >>> rng = np.random.default_rng(0)
+    >>> P = rng.dirichlet(np.ones(3), size=200)
+    >>> y = np.array([rng.choice(3, p=p) for p in P])
+    >>> model = SplitConformalClassifier(alpha=0.1).fit(P[:100], y[:100])
+    >>> sets = model.predict_set(P[100:])
+    >>> sets.shape, sets.dtype
+    ((100, 3), dtype('bool'))
+    """
+
+    _fitted_attributes = ("threshold_", "classes_", "n_classes_", "n_calibration_")
+
+    def __init__(
+        self,
+        estimator: Any = None,
+        alpha: float = 0.1,
+        score: str = "lac",
+        score_params: dict | None = None,
+    ):
+        self.estimator = estimator
+        self.alpha = alpha
+        self.score = score
+        self.score_params = score_params
+
+    def _stages(self, n_classes: int):
+        params = check_score(self.score, self.score_params)
+        return [_MarginalStage(self, params, check_alpha(self.alpha))]
+
+    def _sets_from_probabilities(self, probabilities: np.ndarray) -> np.ndarray:
+        params = check_score(self.score, self.score_params)
+        return sets_from_thresholds(self.score, params, probabilities, self.threshold_)
