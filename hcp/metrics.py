@@ -1,0 +1,201 @@
+"""Coverage metrics with the α-OCC paper's definitions (CovGap, AvgSize, occupied recall, ECE)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from hcp._validation import check_class_alpha, check_labels, check_probabilities, check_sets
+from hcp.scores import background_mask
+
+__all__ = [
+    "coverage",
+    "class_coverage",
+    "coverage_gap",
+    "average_set_size",
+    "occupied_recall",
+    "expected_calibration_error",
+    "report",
+]
+
+
+def _covered(sets: Any, y: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    sets = check_sets(sets)
+    labels = check_labels(y, sets.shape[1], sets.shape[0], name="y")
+    return sets, labels, sets[np.arange(labels.shape[0]), labels]
+
+
+def coverage(sets: Any, y: Any) -> float:
+    """Marginal coverage: fraction of rows whose set contains the true label.
+
+    Examples
+    --------
+    >>> coverage([[True, False], [True, True]], [1, 1])
+    0.5
+    """
+    _, _, covered = _covered(sets, y)
+    return float(covered.mean()) if covered.size else float("nan")
+
+
+def class_coverage(sets: Any, y: Any) -> np.ndarray:
+    """Per-class coverage ``c_y``: fraction of rows labelled ``y`` whose set contains ``y``
+    (NaN for classes without rows).
+
+    Examples
+    --------
+    >>> class_coverage([[True, False], [True, True], [False, False]], [0, 1, 1]).tolist()
+    [1.0, 0.5]
+    """
+    sets, labels, covered = _covered(sets, y)
+    k = sets.shape[1]
+    support = np.bincount(labels, minlength=k).astype(np.float64)
+    hits = np.bincount(labels, weights=covered, minlength=k)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(support > 0, hits / support, np.nan)
+
+
+def coverage_gap(sets: Any, y: Any, alpha: Any, empty_class: Any = 0) -> float:
+    """CovGap: mean over non-empty classes present of ``|c_y - (1 - α_y)|``.
+
+    Examples
+    --------
+    >>> sets = np.array([[True, False, False], [False, True, False], [False, False, False]])
+    >>> coverage_gap(sets, [0, 1, 2], alpha=0.1)  # |1 - .9| and |0 - .9| averaged
+    0.5
+    """
+    sets = check_sets(sets)
+    k = sets.shape[1]
+    per_class = class_coverage(sets, y)
+    alphas = _target_alphas(alpha, k, empty_class)
+    keep = ~background_mask(k, empty_class) & ~np.isnan(per_class)
+    if not keep.any():
+        return float("nan")
+    return float(np.mean(np.abs(per_class[keep] - (1.0 - alphas[keep]))))
+
+
+def _target_alphas(alpha: Any, n_classes: int, empty_class: Any) -> np.ndarray:
+    """Per-class targets; background entries may be NaN (they carry no target)."""
+    if np.ndim(alpha) == 0:
+        return check_class_alpha(alpha, n_classes)
+    alphas = np.asarray(alpha, dtype=np.float64).copy()
+    background = background_mask(n_classes, empty_class)
+    if alphas.shape == (n_classes,):
+        alphas[background] = 0.5  # placeholder, never read
+    alphas = check_class_alpha(alphas, n_classes)
+    alphas[background] = np.nan
+    return alphas
+
+
+def average_set_size(sets: Any, empty_class: Any = 0) -> float:
+    """AvgSize: mean over ALL rows of ``|C(x) \\ {empty}|`` (background classes not counted).
+
+    Examples
+    --------
+    >>> average_set_size([[True, True, False], [True, False, False]])
+    0.5
+    """
+    sets = check_sets(sets)
+    occupied = ~background_mask(sets.shape[1], empty_class)
+    if sets.shape[0] == 0:
+        return float("nan")
+    return float(sets[:, occupied].sum(dtype=np.int64) / sets.shape[0])
+
+
+def occupied_recall(occupied: Any, y: Any, n_classes: int) -> np.ndarray:
+    """Per-class occupied recall: fraction of rows labelled ``y`` predicted occupied.
+
+    Examples
+    --------
+    >>> occupied_recall([True, False, True], [1, 1, 2], 3).tolist()
+    [nan, 0.5, 1.0]
+    """
+    mask = np.asarray(occupied)
+    if mask.dtype != np.bool_ or mask.ndim != 1:
+        raise TypeError(f"occupied: expected a 1-D boolean array, got {mask.dtype} {mask.shape}")
+    labels = check_labels(y, n_classes, mask.shape[0], name="y")
+    support = np.bincount(labels, minlength=n_classes).astype(np.float64)
+    hits = np.bincount(labels, weights=mask, minlength=n_classes)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(support > 0, hits / support, np.nan)
+
+
+def expected_calibration_error(probabilities: Any, y: Any, n_bins: int = 15) -> float:
+    """ECE with confidence = max probability and ``n_bins`` equal-width bins (L1, weighted).
+
+    Examples
+    --------
+    >>> expected_calibration_error([[0.9, 0.1], [0.6, 0.4]], [0, 1], n_bins=10)
+    0.35
+    """
+    p = check_probabilities(probabilities)
+    labels = check_labels(y, p.shape[1], p.shape[0], name="y")
+    if n_bins < 1:
+        raise ValueError(f"n_bins: must be >= 1, got {n_bins}")
+    if labels.size == 0:
+        return float("nan")
+    confidence = p.max(axis=1).astype(np.float64)
+    correct = (np.argmax(p, axis=1) == labels).astype(np.float64)
+    bins = np.clip(np.ceil(confidence * n_bins).astype(np.int64) - 1, 0, n_bins - 1)
+    count = np.bincount(bins, minlength=n_bins)
+    conf_sum = np.bincount(bins, weights=confidence, minlength=n_bins)
+    acc_sum = np.bincount(bins, weights=correct, minlength=n_bins)
+    return float(np.abs(conf_sum - acc_sum).sum() / labels.size)
+
+
+def report(
+    sets: Any,
+    y: Any,
+    alpha: Any,
+    *,
+    empty_class: Any = 0,
+    occupied: Any = None,
+    class_names: Sequence[str] | None = None,
+) -> pd.DataFrame:
+    """Per-class table of support, target and achieved coverage, gap and occupied recall.
+
+    The summary numbers (``coverage_gap``, ``average_set_size``, ``coverage``) are in
+    ``DataFrame.attrs``.
+
+    Examples
+    --------
+    >>> sets = np.array([[True, False, False], [False, True, False], [False, True, True]])
+    >>> table = report(sets, [0, 1, 2], alpha=0.1)
+    >>> table[["support", "coverage"]].to_dict("list")
+    {'support': [1, 1, 1], 'coverage': [1.0, 1.0, 1.0]}
+    >>> round(table.attrs["average_set_size"], 3)
+    1.0
+    """
+    sets = check_sets(sets)
+    k = sets.shape[1]
+    labels = check_labels(y, k, sets.shape[0], name="y")
+    alphas = _target_alphas(alpha, k, empty_class)
+    per_class = class_coverage(sets, labels)
+    background = background_mask(k, empty_class)
+    names = list(class_names) if class_names is not None else [str(i) for i in range(k)]
+    if len(names) != k:
+        raise ValueError(f"class_names: expected {k} names, got {len(names)}")
+    sizes = sets[:, ~background].sum(axis=1)
+    support = np.bincount(labels, minlength=k)
+    size_by_class = np.bincount(labels, weights=sizes, minlength=k)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_size = np.where(support > 0, size_by_class / support, np.nan)
+    table = pd.DataFrame(
+        {
+            "class": names,
+            "support": support,
+            "target_coverage": np.where(background, np.nan, 1.0 - alphas),
+            "coverage": per_class,
+            "gap": np.where(background, np.nan, np.abs(per_class - (1.0 - alphas))),
+            "mean_set_size": mean_size,
+        }
+    )
+    if occupied is not None:
+        table["occupied_recall"] = occupied_recall(occupied, labels, k)
+    keep = ~background & (support > 0)
+    table.attrs["coverage_gap"] = float(np.nanmean(table["gap"].to_numpy()[keep]))
+    table.attrs["average_set_size"] = average_set_size(sets, empty_class)
+    table.attrs["coverage"] = coverage(sets, labels)
+    return table
