@@ -1,0 +1,28 @@
+"""Voxel-grid side of hcp: volumes to calibration rows, set storage, datasets, SSC metrics.
+
+numpy only (no torch); builds on the core and never imports :mod:`hcp.depth_up`.
+"""
+
+# --- data layer: grid adapters, set packing, SSC metrics, dataset formats -----------------
+from hcp.occ import datasets
+from hcp.occ.grid import GridRows, grid_to_rows, rows_to_grid, softmax
+from hcp.occ.sets import pack_sets, set_sizes_from_packed, unpack_sets
+from hcp.occ.ssc_metrics import SSCMetrics, VoxelECE, ssc_metrics, voxel_ece
+
+__all__ = [
+    "GridRows",
+    "SSCMetrics",
+    "VoxelECE",
+    "datasets",
+    "grid_to_rows",
+    "pack_sets",
+    "rows_to_grid",
+    "set_sizes_from_packed",
+    "softmax",
+    "ssc_metrics",
+    "unpack_sets",
+    "voxel_ece",
+]
+
+# --- streaming calibration, synthetic world, command-line helpers (added by the lead) ------
+# Import them below and extend __all__ with `__all__ += [...]`.

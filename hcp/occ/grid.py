@@ -1,0 +1,322 @@
+"""Grid adapters: turn ``(K, X, Y, Z)`` volumes into calibration rows and back.
+
+A model for semantic occupancy emits one probability (or logit) volume of shape
+``(K, X, Y, Z)`` per scan and the dataset gives a label volume of shape ``(X, Y, Z)``. The
+conformal core works on ``(n, K)`` rows. :func:`grid_to_rows` keeps the voxels that count
+(label not ``ignore_index``, ``valid`` true), remembers their flat C-order indices, and
+:func:`rows_to_grid` scatters per-row results (labels, set sizes, packed sets, or whole
+``(n, K)`` rows) back into a volume.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = ["GridRows", "grid_to_rows", "rows_to_grid", "softmax"]
+
+_FLOAT_DTYPES = (np.float16, np.float32, np.float64)
+
+
+class GridRows(NamedTuple):
+    """Rows taken from a voxel volume, with where they came from.
+
+    Attributes
+    ----------
+    rows : ndarray of shape (n, K)
+        C-contiguous probability rows, one per kept voxel, in flat C order of the grid.
+    labels : ndarray of shape (n,) or None
+        Labels of the kept voxels (dtype of the input labels), ``None`` when no labels were
+        given.
+    index : ndarray of shape (n,), int64
+        Flat C-order index of each kept voxel in the ``(X, Y, Z)`` grid, increasing; feed it
+        to :func:`rows_to_grid` to put per-row values back.
+    """
+
+    rows: np.ndarray
+    labels: np.ndarray | None
+    index: np.ndarray
+
+
+def softmax(logits: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Turn logits into probabilities along ``axis``, without overflow.
+
+    The maximum along ``axis`` is subtracted before exponentiating, so any finite logits
+    work. float16 and float32 inputs are computed and returned in float32, float64 in
+    float64 (float16 arithmetic would lose too much for small probabilities).
+
+    Parameters
+    ----------
+    logits : ndarray of floats
+        Finite logits; the class axis is ``axis`` (0 for ``(K, X, Y, Z)`` volumes, -1 for
+        ``(n, K)`` rows).
+    axis : int, default 0
+        The class axis.
+
+    Returns
+    -------
+    ndarray
+        Probabilities of the same shape, summing to 1 along ``axis``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> p = softmax(np.array([[0.0, 1000.0], [0.0, 1000.0]]), axis=0)
+    >>> p.tolist()
+    [[0.5, 0.5], [0.5, 0.5]]
+    >>> softmax(np.array([[0.0, np.log(3.0)]]), axis=1).round(3).tolist()
+    [[0.25, 0.75]]
+    """
+    array = np.asarray(logits)
+    if array.dtype not in _FLOAT_DTYPES:
+        raise TypeError(f"logits: dtype {array.dtype} is not float16, float32 or float64")
+    if array.ndim == 0:
+        raise ValueError("logits: expected at least one dimension, got a scalar")
+    work_dtype = np.float64 if array.dtype == np.float64 else np.float32
+    out = array.astype(work_dtype, copy=True)
+    out -= out.max(axis=axis, keepdims=True)
+    np.exp(out, out=out)
+    out /= out.sum(axis=axis, keepdims=True)
+    return out
+
+
+def _check_volume(probs: np.ndarray, name: str) -> np.ndarray:
+    array = np.asarray(probs)
+    if array.ndim != 4:
+        raise ValueError(f"{name}: expected shape (K, X, Y, Z), got {array.shape}")
+    if array.dtype not in _FLOAT_DTYPES:
+        raise TypeError(f"{name}: dtype {array.dtype} is not float16, float32 or float64")
+    if array.shape[0] < 1:
+        raise ValueError(f"{name}: class axis has length 0")
+    return array
+
+
+def _first_position(mask: np.ndarray) -> tuple[int, ...]:
+    """Grid position of the first true entry of ``mask`` (C order)."""
+    flat = int(np.argmax(mask.reshape(-1)))
+    return tuple(int(i) for i in np.unravel_index(flat, mask.shape))
+
+
+def check_labels(labels: np.ndarray, n_classes: int, ignore_index: int | None, name: str) -> None:
+    """Raise unless ``labels`` is integer with values in ``0..n_classes-1`` or ``ignore_index``.
+
+    Parameters
+    ----------
+    labels : ndarray of integers
+        Labels of any shape.
+    n_classes : int
+        Number of classes K.
+    ignore_index : int or None
+        The one value outside ``0..K-1`` that is allowed (None: none is).
+    name : str
+        Argument name used in error messages.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> check_labels(np.array([0, 1, 255]), 2, 255, "labels")
+    >>> check_labels(np.array([0, 7]), 2, 255, "labels")
+    Traceback (most recent call last):
+    ...
+    ValueError: labels: value 7 at position (1,) is outside 0..1 (and is not ignore_index 255)
+    """
+    if not np.issubdtype(labels.dtype, np.integer):
+        raise TypeError(f"{name}: dtype {labels.dtype} is not an integer type")
+    if labels.size == 0:
+        return
+    bad = (labels < 0) | (labels >= n_classes)
+    if ignore_index is not None:
+        bad &= labels != ignore_index
+    if bad.any():
+        position = _first_position(bad)
+        suffix = f" (and is not ignore_index {ignore_index})" if ignore_index is not None else ""
+        raise ValueError(
+            f"{name}: value {int(labels[position])} at position {position} is outside "
+            f"0..{n_classes - 1}{suffix}"
+        )
+
+
+def grid_to_rows(
+    probs: np.ndarray,
+    labels: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    *,
+    logits: bool = False,
+    ignore_index: int = 255,
+) -> GridRows:
+    """Turn a ``(K, X, Y, Z)`` volume into ``(n, K)`` rows of the voxels that count.
+
+    A voxel is kept when its label is not ``ignore_index`` (if ``labels`` is given) and
+    ``valid`` is true there (if ``valid`` is given). The kept voxels are gathered with one
+    strided copy straight into C-ordered rows (no per-class loop, no full-volume transpose),
+    so the cost is proportional to the kept voxels. With ``logits=True`` the softmax is
+    applied to the kept rows only.
+
+    Parameters
+    ----------
+    probs : ndarray of shape (K, X, Y, Z), float16/32/64
+        Probabilities (or logits with ``logits=True``); may be a memory map. Row sums are not
+        checked here, the conformal estimators check them.
+    labels : ndarray of shape (X, Y, Z), integer, optional
+        Class per voxel, ``0..K-1`` or ``ignore_index``. Every voxel is checked, including
+        invalid ones.
+    valid : ndarray of shape (X, Y, Z), bool, optional
+        False marks voxels to drop (e.g. SemanticKITTI ``.invalid`` inverted, Occ3D's camera
+        mask).
+    logits : bool, default False
+        Treat ``probs`` as logits and return softmax rows (float32, or float64 for float64
+        input).
+    ignore_index : int, default 255
+        Label value of voxels that are never calibrated on nor scored.
+
+    Returns
+    -------
+    GridRows
+        ``(rows, labels, index)``: rows ``(n, K)`` in the input dtype (probabilities) or the
+        softmax dtype (logits), labels ``(n,)`` or None, flat indices ``(n,)`` int64.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> probs = np.zeros((2, 1, 1, 3), dtype=np.float32)
+    >>> probs[0] = 0.25
+    >>> probs[1] = 0.75
+    >>> labels = np.array([[[1, 255, 0]]], dtype=np.uint8)
+    >>> rows, kept_labels, index = grid_to_rows(probs, labels)
+    >>> rows.tolist(), kept_labels.tolist(), index.tolist()
+    ([[0.25, 0.75], [0.25, 0.75]], [1, 0], [0, 2])
+    """
+    volume = _check_volume(probs, "probs")
+    n_classes = volume.shape[0]
+    grid_shape = volume.shape[1:]
+    n_voxels = int(np.prod(grid_shape))
+
+    keep: np.ndarray | None = None
+    label_array: np.ndarray | None = None
+    if labels is not None:
+        label_array = np.asarray(labels)
+        if label_array.shape != grid_shape:
+            raise ValueError(
+                f"labels: shape {label_array.shape} does not match the grid {grid_shape} "
+                f"of probs {volume.shape}"
+            )
+        check_labels(label_array, n_classes, ignore_index, "labels")
+        keep = label_array != ignore_index
+    if valid is not None:
+        valid_array = np.asarray(valid)
+        if valid_array.dtype != np.bool_:
+            raise TypeError(f"valid: dtype {valid_array.dtype} is not bool")
+        if valid_array.shape != grid_shape:
+            raise ValueError(
+                f"valid: shape {valid_array.shape} does not match the grid {grid_shape} "
+                f"of probs {volume.shape}"
+            )
+        keep = valid_array.copy() if keep is None else (keep & valid_array)
+
+    if keep is None:
+        index = np.arange(n_voxels, dtype=np.int64)
+    else:
+        index = np.flatnonzero(keep.reshape(-1)).astype(np.int64, copy=False)
+
+    # (K, V) -> (V, K) is a free view; fancy indexing on its first axis gathers the kept
+    # voxels straight into a C-contiguous (n, K) block: one pass over the kept bytes.
+    columns = volume.reshape(n_classes, n_voxels)
+    rows = columns.T[index] if keep is not None else np.ascontiguousarray(columns.T)
+    if logits:
+        rows = softmax(rows, axis=1)
+    kept_labels = None if label_array is None else label_array.reshape(-1)[index]
+    return GridRows(rows, kept_labels, index)
+
+
+def _exact_fill(fill: float | int, dtype: np.dtype) -> np.generic:
+    """``fill`` converted to ``dtype``, or ValueError when the conversion would change it."""
+    fill_array = np.asarray(fill)
+    if fill_array.ndim != 0:
+        raise ValueError(f"fill: expected a scalar, got shape {fill_array.shape}")
+    if np.issubdtype(dtype, np.floating) and np.isnan(fill_array.astype(np.float64)):
+        return np.asarray(np.nan, dtype=dtype)[()]
+    if not np.isfinite(fill_array.astype(np.float64)) and not np.issubdtype(dtype, np.floating):
+        raise ValueError(f"fill: {fill!r} is not representable in dtype {dtype}")
+    with np.errstate(all="ignore"):
+        converted = fill_array.astype(dtype)
+    if converted.astype(np.float64) != fill_array.astype(np.float64):
+        raise ValueError(f"fill: {fill!r} is not representable in dtype {dtype}")
+    return converted[()]
+
+
+def rows_to_grid(
+    values: np.ndarray,
+    index: np.ndarray,
+    grid_shape: tuple[int, ...],
+    fill: float | int = 0,
+) -> np.ndarray:
+    """Scatter per-row values back into a voxel grid (the inverse of :func:`grid_to_rows`).
+
+    Parameters
+    ----------
+    values : ndarray of shape (n,) or (n, K)
+        One value per row (a label, a set size, a packed set, ...) or one row of K values.
+    index : ndarray of shape (n,), integer
+        Flat C-order voxel indices, as returned by :func:`grid_to_rows`; no duplicates.
+    grid_shape : tuple of int
+        The ``(X, Y, Z)`` grid shape.
+    fill : scalar, default 0
+        Value of the voxels no row maps to; must be representable in ``values.dtype``
+        exactly (e.g. 255 for uint8, NaN only for floats).
+
+    Returns
+    -------
+    ndarray
+        ``grid_shape`` for 1-D values, ``(K, *grid_shape)`` for ``(n, K)`` values, in the
+        dtype of ``values``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rows_to_grid(np.array([7, 9], dtype=np.uint8), np.array([0, 2]), (1, 3), fill=255)
+    array([[  7, 255,   9]], dtype=uint8)
+    >>> rows_to_grid(np.array([[0.1, 0.9]]), np.array([1]), (2,), fill=0.0).tolist()
+    [[0.0, 0.1], [0.0, 0.9]]
+    """
+    value_array = np.asarray(values)
+    index_array = np.asarray(index)
+    shape = tuple(int(s) for s in grid_shape)
+    if any(s < 0 for s in shape):
+        raise ValueError(f"grid_shape: negative extent in {shape}")
+    n_voxels = int(np.prod(shape))
+    if value_array.ndim not in (1, 2):
+        raise ValueError(f"values: expected shape (n,) or (n, K), got {value_array.shape}")
+    if index_array.ndim != 1 or not np.issubdtype(index_array.dtype, np.integer):
+        raise TypeError(
+            f"index: expected a 1-D integer array, got shape {index_array.shape} "
+            f"and dtype {index_array.dtype}"
+        )
+    if index_array.shape[0] != value_array.shape[0]:
+        raise ValueError(
+            f"index: length {index_array.shape[0]} does not match values' "
+            f"{value_array.shape[0]} rows"
+        )
+    if index_array.size:
+        outside = (index_array < 0) | (index_array >= n_voxels)
+        if outside.any():
+            at = int(np.argmax(outside))
+            raise ValueError(
+                f"index: value {int(index_array[at])} at position {at} is outside "
+                f"0..{n_voxels - 1} for grid {shape}"
+            )
+        seen = np.zeros(n_voxels, dtype=np.bool_)
+        seen[index_array] = True
+        if int(seen.sum()) != index_array.shape[0]:
+            raise ValueError("index: contains duplicate voxel indices")
+
+    fill_value = _exact_fill(fill, value_array.dtype)
+
+    if value_array.ndim == 1:
+        out = np.full(n_voxels, fill_value, dtype=value_array.dtype)
+        out[index_array] = value_array
+        return out.reshape(shape)
+    n_classes = value_array.shape[1]
+    out = np.full((n_classes, n_voxels), fill_value, dtype=value_array.dtype)
+    out[:, index_array] = value_array.T
+    return out.reshape((n_classes, *shape))
