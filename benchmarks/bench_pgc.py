@@ -1,0 +1,154 @@
+"""Speed of the probabilistic voxel grid (PGC, Eq. 1) on a KITTI-size frame.
+
+Compares, in the same run and on the same frame:
+
+* ``probabilistic_voxel_grid`` (our traversal, no gradient),
+* the floor: one ``torch.special.ndtr`` over the N ray-voxel crossings PGC evaluates plus one
+  ``index_add_`` of N values into the grid at PGC's own voxel indices (the work no
+  implementation of Eq. 1 can avoid),
+* ``binary_voxel_grid`` (the VoxFormer-style baseline).
+
+Run ``python benchmarks/bench_pgc.py`` (add ``--quick`` for a 1/4-size frame).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from hcp.depth_up import binary_voxel_grid, probabilistic_voxel_grid, ray_voxel_crossings
+
+#: KITTI odometry sequence 08, camera 2 (P2).
+KITTI_INTRINSICS = (707.0912, 707.0912, 601.8873, 183.1104)
+KITTI_SIZE = (376, 1241)  # (H, W)
+GRID_SHAPE = (256, 256, 32)
+VOXEL_SIZE = 0.2
+GRID_ORIGIN = (0.0, -25.6, -2.0)
+
+
+def camera_to_velodyne() -> torch.Tensor:
+    """Camera (x right, y down, z forward) to velodyne (x forward, y left, z up), KITTI-like.
+
+    The camera sits 0.27 m ahead of and 0.08 m below the sensor, i.e. about 1.65 m above the
+    ground, which is near z = -1.73 m in the grid (velodyne) frame.
+    """
+    transform = torch.eye(4, dtype=torch.float64)
+    transform[:3, :3] = torch.tensor(
+        [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64
+    )
+    transform[:3, 3] = torch.tensor([0.27, 0.0, -0.08], dtype=torch.float64)
+    return transform
+
+
+def synthetic_frame(
+    height: int, width: int, intrinsics: tuple[float, float, float, float], seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A road scene's depth map: ground below the horizon, facades above, depths in 2-50 m.
+
+    sigma grows with depth from 0.05 m (at 2 m) to 2 m (at 50 m), times a random factor in
+    [0.75, 1.25], then clipped to [0.05, 2].
+    """
+    fx, fy, cx, cy = intrinsics
+    generator = torch.Generator().manual_seed(seed)
+    rows = torch.arange(height, dtype=torch.float64)[:, None]
+    columns = torch.arange(width, dtype=torch.float64)[None, :]
+    camera_height = 1.65
+    below = rows - cy
+    ground = torch.where(below > 0, camera_height * fy / below.clamp_min(1e-9), math.inf)
+    facade = 12.0 + 30.0 * (0.5 + 0.5 * torch.sin(columns / 97.0 + 0.3 * torch.cos(columns / 23.0)))
+    lateral = (columns - cx).abs() / fx  # facades come closer towards the image sides
+    facade = facade / (1.0 + 1.5 * lateral)
+    depth = torch.minimum(ground, facade.expand(height, width))
+    depth = depth + 0.3 * torch.rand(height, width, generator=generator, dtype=torch.float64)
+    depth = depth.clamp(2.0, 50.0)
+    spread = 0.05 + (2.0 - 0.05) * (depth - 2.0) / 48.0
+    spread = spread * (0.75 + 0.5 * torch.rand(height, width, generator=generator, dtype=torch.float64))
+    return depth.float(), spread.clamp(0.05, 2.0).float()
+
+
+def median_seconds(function: Callable[[], object], repeats: int, sync: Callable[[], None]) -> float:
+    """Median wall time of ``repeats`` calls after one warm-up call."""
+    function()
+    sync()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        sync()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def run(device: torch.device, quick: bool, repeats: int) -> dict[str, float]:
+    height, width = KITTI_SIZE
+    fx, fy, cx, cy = KITTI_INTRINSICS
+    if quick:
+        height, width = height // 2, width // 2
+        fx, fy, cx, cy = fx / 2, fy / 2, cx / 2, cy / 2
+    intrinsics = (fx, fy, cx, cy)
+    mean, sigma = synthetic_frame(height, width, intrinsics)
+    mean, sigma = mean.to(device), sigma.to(device)
+    transform = camera_to_velodyne().to(device)
+    arguments = (intrinsics, transform, GRID_ORIGIN, VOXEL_SIZE, GRID_SHAPE)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+    crossings = ray_voxel_crossings(mean, sigma, *arguments)
+    n_crossings = crossings.voxel.numel()
+    values = crossings.mass.clone()
+    index = crossings.voxel
+    grid = torch.zeros(math.prod(GRID_SHAPE), dtype=mean.dtype, device=device)
+
+    def floor() -> None:
+        torch.special.ndtr(values)
+        grid.index_add_(0, index, values)
+
+    timings = {
+        "pgc": median_seconds(lambda: probabilistic_voxel_grid(mean, sigma, *arguments), repeats, sync),
+        "floor": median_seconds(floor, repeats, sync),
+        "binary": median_seconds(lambda: binary_voxel_grid(mean, *arguments), repeats, sync),
+    }
+    result = probabilistic_voxel_grid(mean, sigma, *arguments)
+    timings.update(
+        pixels=height * width,
+        crossings=n_crossings,
+        occupied=float((result > 0.5).sum()),
+        nonzero=float((result > 0).sum()),
+    )
+    return timings
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="half-resolution frame")
+    parser.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    devices = [torch.device("cpu")]
+    if torch.cuda.is_available():
+        devices.append(torch.device("cuda"))
+    header = (
+        f"{'device':<7}{'pixels':>9}{'crossings N':>13}{'PGC ms':>9}{'floor ms':>10}"
+        f"{'PGC/floor':>11}{'binary ms':>11}{'PGC/binary':>12}"
+    )
+    print(f"grid {GRID_SHAPE} at {VOXEL_SIZE} m, {args.threads} CPU thread(s), "
+          f"median of {args.repeats}")
+    print(header)
+    for device in devices:
+        t = run(device, args.quick, args.repeats)
+        print(
+            f"{device.type:<7}{int(t['pixels']):>9}{int(t['crossings']):>13}"
+            f"{1e3 * t['pgc']:>9.1f}{1e3 * t['floor']:>10.1f}{t['pgc'] / t['floor']:>11.2f}"
+            f"{1e3 * t['binary']:>11.1f}{t['pgc'] / t['binary']:>12.1f}"
+        )
+    print(f"voxels with M_p > 0: {int(t['nonzero'])}, with M_p > 0.5: {int(t['occupied'])}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,591 @@
+"""Depth maps to voxel grids: the probabilistic grid of Eq. 1 (PGC) and the binary baseline.
+
+Geometry (see ``docs/depth_up.md``): pixel ``(u, v)`` (column, row) has the camera ray
+``r = ((u - cx)/fx, (v - cy)/fy, 1)``; the point at camera depth ``z`` is ``z r``. After the
+4x4 ``cam_to_grid`` transform and division by the voxel size, its continuous voxel coordinate
+is the straight line ``q(z) = a + z b`` (``a``: camera centre, ``b``: ray direction, both in
+voxel units), and the voxel holding it is ``floor(q(z))``. Along the ray, the crossings of the
+planes ``q_i = integer`` of axis ``i`` are an arithmetic progression in ``z``:
+``z_i(j) = A_i + j D_i`` with ``D_i = 1 / |b_i|``.
+
+Traversal by arithmetic: every ray segment inside one voxel starts either at the window start
+``z_0`` or at a crossing ``(i, j)``. The segment that starts at crossing ``(i, j)`` lies in the
+voxel whose axis-``i`` index is ``v0_i + s_i (j + 1)`` and whose other indices are
+``floor(q_k(z_i(j)))``; it ends at the nearest of: the next crossing of axis ``i``
+(``z_i(j) + D_i``), the next crossing of each other axis after ``z_i(j)`` (a closed form in
+``floor(q_k)``), and the window end ``z_1``. So the merged, ordered sequence of crossings of
+all three axes never has to be sorted: every segment is enumerated by its ``(axis, j)`` and
+finds its end by counting. Rays are processed in columns ``j`` (a loop over the crossing number,
+at most ``(window length) / (voxel size)`` iterations), each column vectorized over all rays
+that have a ``j``-th crossing; sorting rays by their number of crossings once per axis makes
+those rays a prefix, so no per-column gather is needed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import torch
+from torch import Tensor
+
+from hcp.depth_up._checks import (
+    check_cam_to_grid,
+    check_depth_maps,
+    check_grid_shape,
+    check_intrinsics,
+    check_origin,
+    check_same_maps,
+    check_truncate,
+    check_voxel_size,
+)
+
+__all__ = [
+    "RayVoxelCrossings",
+    "binary_voxel_grid",
+    "probabilistic_voxel_grid",
+    "ray_voxel_crossings",
+    "truncation_error_bound",
+]
+
+#: Rays handled together; bounds the traversal state (about 200 bytes per ray).
+DEFAULT_RAY_CHUNK = 1 << 20
+
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+def truncation_error_bound(truncate: float = 4.0) -> float:
+    """Gaussian mass one ray leaves out of the grid by cutting its density at ``±truncate σ̂``.
+
+    The bound is ``2 (1 - Φ(k))``; it is also the largest amount by which a voxel's value can
+    fall short of the untruncated Eq. 1 because of one ray.
+
+    Examples
+    --------
+    >>> f"{truncation_error_bound(4.0):.2e}"
+    '6.33e-05'
+    """
+    k = check_truncate(truncate)
+    return math.erfc(k / math.sqrt(2.0))
+
+
+@dataclass(frozen=True)
+class _Camera:
+    intrinsics: Tensor  # (B, 4): fx, fy, cx, cy
+    cam_to_grid: Tensor  # (B, 4, 4)
+    origin: Tensor  # (3,)
+    voxel_size: float
+    grid_shape: tuple[int, int, int]
+    height: int
+    width: int
+
+    @property
+    def n_cells(self) -> int:
+        x, y, z = self.grid_shape
+        return x * y * z
+
+    @property
+    def strides(self) -> tuple[int, int, int]:
+        _, y, z = self.grid_shape
+        return (y * z, z, 1)
+
+
+def _ray_lines(camera: _Camera, ray_ids: Tensor) -> tuple[Tensor, Tensor]:
+    """Voxel-unit lines ``q(z) = a + z b`` of the given flat pixel indices, ``(R, 3)`` each."""
+    pixels = camera.height * camera.width
+    frame = torch.div(ray_ids, pixels, rounding_mode="floor")
+    pixel = ray_ids - frame * pixels
+    row = torch.div(pixel, camera.width, rounding_mode="floor")
+    column = pixel - row * camera.width
+    dtype = camera.origin.dtype
+    fx, fy, cx, cy = camera.intrinsics[frame].unbind(1)
+    ray_x = (column.to(dtype) - cx) / fx
+    ray_y = (row.to(dtype) - cy) / fy
+    transform = camera.cam_to_grid[frame]
+    rotation = transform[:, :3, :3]
+    scale = 1.0 / camera.voxel_size
+    direction = (
+        rotation[:, :, 0] * ray_x[:, None] + rotation[:, :, 1] * ray_y[:, None] + rotation[:, :, 2]
+    ) * scale
+    centre = (transform[:, :3, 3] - camera.origin) * scale
+    return centre, direction
+
+
+@dataclass
+class _OtherAxis:
+    """An axis other than a pass's own, as needed to locate and end that pass's segments."""
+
+    start: Tensor  # a_k
+    slope: Tensor  # b_k
+    plane_shift: Tensor  # u_k - a_k, with u_k = 1 if the ray moves up axis k else 0
+    inverse_slope: Tensor  # 1 / b_k (inf where b_k == 0)
+    stride: int
+    top: int
+
+
+@dataclass
+class _Pass:
+    """Segments that start at a crossing of one axis; rays sorted by that axis' crossings."""
+
+    rows: Tensor  # positions of these rays in the chunk's valid-ray arrays
+    active: list[int]  # active[j]: how many (leading) rays have a j-th crossing
+    first: Tensor  # A_i: camera depth of the first crossing
+    spacing: Tensor  # D_i
+    base_index: Tensor  # flat voxel index after the first crossing, other axes excluded
+    index_step: Tensor  # s_i * stride_i
+    others: list[_OtherAxis]
+    window_end: Tensor
+    inv_sigma: Tensor
+    shift: Tensor  # -d / sigma, so that t = z / sigma + shift
+    end_is_free: Tensor  # the window end is d + k sigma (moves with d, sigma)
+
+
+@dataclass
+class _Plan:
+    """Traversal of one chunk of rays: the valid rays, their first segments and three passes."""
+
+    rays: Tensor  # flat pixel indices (into B*H*W) of the rays that deposit mass
+    inv_sigma: Tensor
+    shift: Tensor
+    first_index: Tensor  # flat voxel index of the segment that starts at z_0
+    first_start: Tensor  # z_0
+    first_end: Tensor
+    start_is_free: Tensor  # z_0 is d - k sigma
+    first_end_is_free: Tensor
+    passes: list[_Pass]
+
+
+def _plan(camera: _Camera, mean: Tensor, sigma: Tensor, offset: int, truncate: float) -> _Plan:
+    """Set up the arithmetic traversal of the rays ``offset ..`` (``mean``/``sigma`` flat)."""
+    dtype, device = mean.dtype, mean.device
+    usable = torch.isfinite(mean) & (mean > 0) & torch.isfinite(sigma) & (sigma > 0)
+    rows = torch.nonzero(usable).squeeze(1)
+    depth, spread = mean[rows], sigma[rows]
+    rays = rows + offset
+    start, slope = _ray_lines(camera, rays)
+
+    cells = torch.tensor(camera.grid_shape, dtype=dtype, device=device)
+    flat = slope == 0
+    inverse_slope = torch.where(flat, torch.full_like(slope, math.inf), slope.reciprocal())
+    at_low = -start * inverse_slope
+    at_high = (cells - start) * inverse_slope
+    inside = (start >= 0) & (start < cells)
+    never = torch.where(inside, -math.inf, math.inf).to(dtype)
+    enter = torch.where(flat, never, torch.minimum(at_low, at_high)).amax(1)
+    leave = torch.where(flat, -never, torch.maximum(at_low, at_high)).amin(1)
+    window_low = depth - truncate * spread
+    window_high = depth + truncate * spread
+    z_start = torch.maximum(window_low.clamp_min(0), enter)
+    z_end = torch.minimum(window_high, leave)
+
+    crossed = z_start < z_end
+    if not bool(crossed.all()):
+        keep = torch.nonzero(crossed).squeeze(1)
+        rays, depth, spread, start, slope = rays[keep], depth[keep], spread[keep], start[keep], slope[keep]
+        inverse_slope, z_start, z_end = inverse_slope[keep], z_start[keep], z_end[keep]
+        enter, leave = enter[keep], leave[keep]
+        window_low, window_high = window_low[keep], window_high[keep]
+    start_is_free = window_low >= enter.clamp_min(0)
+    end_is_free = window_high <= leave
+
+    top = cells - 1
+    first_voxel = torch.minimum(torch.addcmul(start, slope, z_start[:, None]).floor_().clamp_min_(0), top)
+    last_voxel = torch.minimum(torch.addcmul(start, slope, z_end[:, None]).floor_().clamp_min_(0), top)
+    crossings = (last_voxel - first_voxel).abs_().to(torch.int64)
+    upward = slope >= 0
+    plane_offset = upward.to(dtype)
+    plane_shift = plane_offset - start
+    first_crossing = (first_voxel + plane_shift) * inverse_slope
+    spacing = inverse_slope.abs()
+
+    pixels = camera.height * camera.width
+    frame_base = torch.div(rays, pixels, rounding_mode="floor") * camera.n_cells
+    strides = torch.tensor(camera.strides, dtype=torch.int64, device=device)
+    voxel_ids = first_voxel.to(torch.int64)
+    first_index = frame_base + (voxel_ids * strides).sum(1)
+    nearest = first_crossing.amin(1)
+    first_end = torch.minimum(nearest, z_end)
+    first_end_is_free = (nearest >= z_end) & end_is_free
+    torch.maximum(first_end, z_start, out=first_end)
+
+    inv_sigma = spread.reciprocal()
+    shift = -depth * inv_sigma
+    direction = torch.where(upward, 1, -1).to(torch.int64)
+
+    passes = []
+    for axis in range(3):
+        counts, order = torch.sort(crossings[:, axis], descending=True)
+        n_rows = int((counts > 0).sum())
+        if n_rows == 0:
+            continue
+        order, counts = order[:n_rows], counts[:n_rows]
+        at_most = torch.bincount(counts).cumsum(0)[:-1]
+        active = (n_rows - at_most).tolist()
+        axis_step = direction[order, axis] * camera.strides[axis]
+        others = [
+            _OtherAxis(
+                start=start[order, k].contiguous(),
+                slope=slope[order, k].contiguous(),
+                plane_shift=plane_shift[order, k].contiguous(),
+                inverse_slope=inverse_slope[order, k].contiguous(),
+                stride=camera.strides[k],
+                top=camera.grid_shape[k] - 1,
+            )
+            for k in range(3)
+            if k != axis
+        ]
+        passes.append(
+            _Pass(
+                rows=order,
+                active=active,
+                first=first_crossing[order, axis].contiguous(),
+                spacing=spacing[order, axis].contiguous(),
+                base_index=frame_base[order] + voxel_ids[order, axis] * camera.strides[axis]
+                + axis_step,
+                index_step=axis_step,
+                others=others,
+                window_end=z_end[order],
+                inv_sigma=inv_sigma[order],
+                shift=shift[order],
+                end_is_free=end_is_free[order],
+            )
+        )
+    return _Plan(
+        rays=rays,
+        inv_sigma=inv_sigma,
+        shift=shift,
+        first_index=first_index,
+        first_start=z_start,
+        first_end=first_end,
+        start_is_free=start_is_free,
+        first_end_is_free=first_end_is_free,
+        passes=passes,
+    )
+
+
+def _column(step: _Pass, j: int, m: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Segments that start at the ``j``-th crossing of the pass' axis, for its first ``m`` rays.
+
+    Returns the flat voxel index, start and end depth of each segment and whether the end is
+    the window end ``z_1``.
+    """
+    z = torch.add(step.first[:m], step.spacing[:m], alpha=j)
+    end = z + step.spacing[:m]
+    index = torch.add(step.base_index[:m], step.index_step[:m], alpha=j)
+    for other in step.others:
+        voxel = torch.addcmul(other.start[:m], other.slope[:m], z).floor_().clamp_(0, other.top)
+        torch.minimum(end, (voxel + other.plane_shift[:m]).mul_(other.inverse_slope[:m]), out=end)
+        index += voxel.to(torch.int64) * other.stride
+    window_end = step.window_end[:m]
+    at_window_end = end >= window_end
+    torch.minimum(end, window_end, out=end)
+    torch.maximum(end, z, out=end)
+    return index, z, end, at_window_end
+
+
+def _segment_mass(start: Tensor, end: Tensor, inv_sigma: Tensor, shift: Tensor) -> Tensor:
+    """Gaussian mass ``Φ(t_end) - Φ(t_start)`` of segments, ``t = (z - d) / σ``."""
+    mass = torch.special.ndtr(torch.addcmul(shift, end, inv_sigma))
+    mass -= torch.special.ndtr(torch.addcmul(shift, start, inv_sigma))
+    return mass.clamp_min_(0)
+
+
+def _chunks(total: int, ray_chunk: int) -> range:
+    return range(0, total, ray_chunk)
+
+
+def _deposit(
+    camera: _Camera, mean: Tensor, sigma: Tensor, truncate: float, ray_chunk: int, batch: int
+) -> Tensor:
+    """Unclamped sum of Eq. 1 over all rays, flat ``(batch * X * Y * Z,)``."""
+    grid = torch.zeros(batch * camera.n_cells, dtype=mean.dtype, device=mean.device)
+    for offset in _chunks(mean.numel(), ray_chunk):
+        plan = _plan(camera, mean[offset : offset + ray_chunk], sigma[offset : offset + ray_chunk],
+                     offset, truncate)
+        grid.index_add_(
+            0,
+            plan.first_index,
+            _segment_mass(plan.first_start, plan.first_end, plan.inv_sigma, plan.shift),
+        )
+        for step in plan.passes:
+            for j, m in enumerate(step.active):
+                index, z, end, _ = _column(step, j, m)
+                grid.index_add_(0, index, _segment_mass(z, end, step.inv_sigma[:m], step.shift[:m]))
+    return grid
+
+
+def _mass_partials(
+    start: Tensor,
+    end: Tensor,
+    inv_sigma: Tensor,
+    shift: Tensor,
+    start_free: Tensor | None,
+    end_free: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """∂mass/∂d and ∂mass/∂σ of segments; an end at ``d ± kσ`` has constant ``t = ±k``."""
+    t_start = torch.addcmul(shift, start, inv_sigma)
+    t_end = torch.addcmul(shift, end, inv_sigma)
+    density_start = torch.exp(-0.5 * t_start.square()) * _INV_SQRT_2PI
+    density_end = torch.exp(-0.5 * t_end.square()) * _INV_SQRT_2PI
+    density_end.masked_fill_(end_free, 0)
+    if start_free is not None:
+        density_start.masked_fill_(start_free, 0)
+    d_mean = (density_start - density_end) * inv_sigma
+    d_sigma = (t_start * density_start - t_end * density_end) * inv_sigma
+    return d_mean, d_sigma
+
+
+def _deposit_backward(
+    camera: _Camera, mean: Tensor, sigma: Tensor, truncate: float, ray_chunk: int,
+    grad_grid: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """Gradients of ``sum(grad_grid * _deposit(...))`` w.r.t. the flat mean and sigma."""
+    grad_mean = torch.zeros_like(mean)
+    grad_sigma = torch.zeros_like(sigma)
+    for offset in _chunks(mean.numel(), ray_chunk):
+        plan = _plan(camera, mean[offset : offset + ray_chunk], sigma[offset : offset + ray_chunk],
+                     offset, truncate)
+        weight = grad_grid[plan.first_index]
+        d_mean, d_sigma = _mass_partials(
+            plan.first_start, plan.first_end, plan.inv_sigma, plan.shift,
+            plan.start_is_free, plan.first_end_is_free,
+        )
+        ray_mean = weight * d_mean
+        ray_sigma = weight * d_sigma
+        for step in plan.passes:
+            pass_mean = torch.zeros_like(step.inv_sigma)
+            pass_sigma = torch.zeros_like(step.inv_sigma)
+            for j, m in enumerate(step.active):
+                index, z, end, at_window_end = _column(step, j, m)
+                end_free = at_window_end & step.end_is_free[:m]
+                d_mean, d_sigma = _mass_partials(
+                    z, end, step.inv_sigma[:m], step.shift[:m], None, end_free
+                )
+                weight = grad_grid[index]
+                pass_mean[:m] += weight * d_mean
+                pass_sigma[:m] += weight * d_sigma
+            ray_mean.index_add_(0, step.rows, pass_mean)
+            ray_sigma.index_add_(0, step.rows, pass_sigma)
+        grad_mean.index_add_(0, plan.rays, ray_mean)
+        grad_sigma.index_add_(0, plan.rays, ray_sigma)
+    return grad_mean, grad_sigma
+
+
+class _GaussianRayMass(torch.autograd.Function):
+    """Eq. 1 before ``min(1, ·)``, with a backward pass that re-traverses the rays."""
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, mean: Tensor, sigma: Tensor, camera: _Camera, truncate: float,
+        ray_chunk: int, batch: int,
+    ) -> Tensor:
+        ctx.save_for_backward(mean, sigma)
+        ctx.camera, ctx.truncate, ctx.ray_chunk = camera, truncate, ray_chunk
+        return _deposit(camera, mean, sigma, truncate, ray_chunk, batch)
+
+    @staticmethod
+    def backward(ctx: Any, grad_grid: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        mean, sigma = ctx.saved_tensors
+        grad_mean, grad_sigma = _deposit_backward(
+            ctx.camera, mean, sigma, ctx.truncate, ctx.ray_chunk, grad_grid.contiguous()
+        )
+        return (
+            grad_mean if ctx.needs_input_grad[0] else None,
+            grad_sigma if ctx.needs_input_grad[1] else None,
+            None, None, None, None,
+        )
+
+
+def _camera(
+    reference: Tensor, intrinsics: Any, cam_to_grid: Any, origin: Any, voxel_size: Any,
+    grid_shape: Any,
+) -> _Camera:
+    batch, height, width = reference.shape
+    return _Camera(
+        intrinsics=check_intrinsics(intrinsics, batch, reference.dtype, reference.device),
+        cam_to_grid=check_cam_to_grid(cam_to_grid, batch, reference.dtype, reference.device),
+        origin=check_origin(origin, reference.dtype, reference.device),
+        voxel_size=check_voxel_size(voxel_size),
+        grid_shape=check_grid_shape(grid_shape),
+        height=height,
+        width=width,
+    )
+
+
+def _check_ray_chunk(ray_chunk: Any) -> int:
+    if isinstance(ray_chunk, bool) or not isinstance(ray_chunk, int) or ray_chunk <= 0:
+        raise ValueError(f"ray_chunk: expected a positive integer, got {ray_chunk!r}")
+    return ray_chunk
+
+
+def probabilistic_voxel_grid(
+    mean: Tensor,
+    sigma: Tensor,
+    intrinsics: Any,
+    cam_to_grid: Any,
+    origin: Any,
+    voxel_size: float,
+    grid_shape: Any,
+    truncate: float = 4.0,
+    ray_chunk: int = DEFAULT_RAY_CHUNK,
+) -> Tensor:
+    """Probabilistic voxel grid ``M_p`` of Eq. 1 from a depth mean and standard deviation map.
+
+    ``M_p(v) = min(1, Σ_rays ∫_{z_s}^{z_e} N(z | d̂, σ̂²) dz)`` where ``[z_s, z_e]`` is the
+    stretch of camera depth the ray spends inside voxel ``v``, restricted to the window
+    ``[d̂ - kσ̂, d̂ + kσ̂] ∩ {z > 0} ∩ grid box`` (``k = truncate``). Cutting the density at
+    ``±kσ̂`` drops at most ``2 (1 - Φ(k))`` of a ray's mass (``6.3e-5`` for ``k = 4``), see
+    :func:`truncation_error_bound`. Mass at ``z <= 0`` or outside the grid box is dropped.
+
+    Parameters
+    ----------
+    mean, sigma : Tensor
+        ``(H, W)`` or ``(B, H, W)`` float32/float64 maps of d̂ and σ̂ (metres, camera depth z).
+        A pixel whose mean or sigma is ``<= 0`` or not finite contributes nothing.
+    intrinsics : array-like
+        ``(fx, fy, cx, cy)``, a 3x3 ``K``, or per frame ``(B, 4)`` / ``(B, 3, 3)``.
+    cam_to_grid : array-like
+        ``(4, 4)`` or ``(B, 4, 4)`` transform from camera coordinates (x right, y down,
+        z forward, metres) to the grid frame.
+    origin : array-like
+        ``(3,)`` minimum corner of the grid in the grid frame.
+    voxel_size : float
+        Edge length of a voxel (metres).
+    grid_shape : tuple of 3 ints
+        ``(X, Y, Z)``.
+    truncate : float
+        Half-width ``k`` of the depth window in standard deviations.
+    ray_chunk : int
+        Rays traversed together (bounds memory at roughly 200 bytes per ray).
+
+    Returns
+    -------
+    Tensor
+        ``(X, Y, Z)`` or ``(B, X, Y, Z)`` values in ``[0, 1]``, same dtype and device as
+        ``mean``. Differentiable w.r.t. ``mean`` and ``sigma``; the gradient is 0 where the sum
+        exceeds 1 (the ``min``) and where a window end ``d̂ ± kσ̂`` cuts a voxel it is the
+        gradient of the truncated integral.
+
+    Examples
+    --------
+    >>> import torch
+    >>> mean = torch.full((1, 1), 2.1)  # one pixel on the optical axis
+    >>> sigma = torch.full((1, 1), 0.1)
+    >>> grid = probabilistic_voxel_grid(mean, sigma, (1.0, 1.0, 0.0, 0.0), torch.eye(4),
+    ...                                 (-0.5, -0.5, 0.0), 0.5, (2, 2, 8))
+    >>> [round(value, 4) for value in grid[1, 1].tolist()]
+    [0.0, 0.0, 0.0, 0.1586, 0.8413, 0.0, 0.0, 0.0]
+    """
+    mean_maps, batched = check_depth_maps("mean", mean)
+    sigma_maps, _ = check_depth_maps("sigma", sigma)
+    check_same_maps("mean", mean, "sigma", sigma)
+    camera = _camera(mean_maps, intrinsics, cam_to_grid, origin, voxel_size, grid_shape)
+    k = check_truncate(truncate)
+    chunk = _check_ray_chunk(ray_chunk)
+    batch = mean_maps.shape[0]
+    flat_mean = mean_maps.reshape(-1).contiguous()
+    flat_sigma = sigma_maps.reshape(-1).contiguous()
+    if torch.is_grad_enabled() and (flat_mean.requires_grad or flat_sigma.requires_grad):
+        raw = _GaussianRayMass.apply(flat_mean, flat_sigma, camera, k, chunk, batch)
+    else:
+        with torch.no_grad():
+            raw = _deposit(camera, flat_mean, flat_sigma, k, chunk, batch)
+    grid = raw.reshape(batch, *camera.grid_shape).clamp(max=1.0)
+    return grid if batched else grid[0]
+
+
+class RayVoxelCrossings(NamedTuple):
+    """Every (ray, voxel) pair :func:`probabilistic_voxel_grid` evaluates, in no set order."""
+
+    voxel: Tensor  # flat index into (B, X, Y, Z)
+    ray: Tensor  # flat index into (B, H, W)
+    z_start: Tensor
+    z_end: Tensor
+    mass: Tensor
+
+
+def ray_voxel_crossings(
+    mean: Tensor,
+    sigma: Tensor,
+    intrinsics: Any,
+    cam_to_grid: Any,
+    origin: Any,
+    voxel_size: float,
+    grid_shape: Any,
+    truncate: float = 4.0,
+) -> RayVoxelCrossings:
+    """List the ray segments behind :func:`probabilistic_voxel_grid` (for inspection, benchmarks).
+
+    Scatter-adding ``mass`` into ``voxel`` and clamping at 1 gives the probabilistic grid.
+    Needs memory proportional to the number of segments; no gradient.
+
+    Examples
+    --------
+    >>> import torch
+    >>> c = ray_voxel_crossings(torch.full((1, 1), 2.1), torch.full((1, 1), 0.02),
+    ...                         (1.0, 1.0, 0.0, 0.0), torch.eye(4), (-0.5, -0.5, 0.0), 0.5,
+    ...                         (2, 2, 8))
+    >>> len(c.voxel), round(float(c.mass.sum()), 4)
+    (1, 0.9999)
+    """
+    mean_maps, _ = check_depth_maps("mean", mean)
+    sigma_maps, _ = check_depth_maps("sigma", sigma)
+    check_same_maps("mean", mean, "sigma", sigma)
+    camera = _camera(mean_maps, intrinsics, cam_to_grid, origin, voxel_size, grid_shape)
+    k = check_truncate(truncate)
+    flat_mean = mean_maps.detach().reshape(-1).contiguous()
+    flat_sigma = sigma_maps.detach().reshape(-1).contiguous()
+    parts: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor]] = []
+    for offset in _chunks(flat_mean.numel(), DEFAULT_RAY_CHUNK):
+        plan = _plan(camera, flat_mean[offset : offset + DEFAULT_RAY_CHUNK],
+                     flat_sigma[offset : offset + DEFAULT_RAY_CHUNK], offset, k)
+        mass = _segment_mass(plan.first_start, plan.first_end, plan.inv_sigma, plan.shift)
+        parts.append((plan.first_index, plan.rays, plan.first_start, plan.first_end, mass))
+        for step in plan.passes:
+            rays = plan.rays[step.rows]
+            for j, m in enumerate(step.active):
+                index, z, end, _ = _column(step, j, m)
+                mass = _segment_mass(z, end, step.inv_sigma[:m], step.shift[:m])
+                parts.append((index, rays[:m], z, end, mass))
+    voxel, ray, z_start, z_end, mass = (torch.cat(column) for column in zip(*parts, strict=True))
+    return RayVoxelCrossings(voxel, ray, z_start, z_end, mass)
+
+
+def binary_voxel_grid(
+    depth: Tensor,
+    intrinsics: Any,
+    cam_to_grid: Any,
+    origin: Any,
+    voxel_size: float,
+    grid_shape: Any,
+) -> Tensor:
+    """Binary voxel grid ``M_b`` (VoxFormer-style): 1 where at least one back-projected point lands.
+
+    Parameters are as in :func:`probabilistic_voxel_grid`; pixels with depth ``<= 0`` or not
+    finite are skipped. Returns a float tensor of 0/1, ``(X, Y, Z)`` or ``(B, X, Y, Z)``.
+
+    Examples
+    --------
+    >>> import torch
+    >>> grid = binary_voxel_grid(torch.full((1, 1), 2.1), (1.0, 1.0, 0.0, 0.0), torch.eye(4),
+    ...                          (-0.5, -0.5, 0.0), 0.5, (2, 2, 8))
+    >>> grid[1, 1].tolist()
+    [0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
+    """
+    depth_maps, batched = check_depth_maps("depth", depth)
+    camera = _camera(depth_maps, intrinsics, cam_to_grid, origin, voxel_size, grid_shape)
+    batch = depth_maps.shape[0]
+    flat = depth_maps.detach().reshape(-1)
+    rays = torch.nonzero(torch.isfinite(flat) & (flat > 0)).squeeze(1)
+    start, slope = _ray_lines(camera, rays)
+    voxel = torch.addcmul(start, slope, flat[rays][:, None]).floor_()
+    cells = torch.tensor(camera.grid_shape, dtype=voxel.dtype, device=voxel.device)
+    inside = ((voxel >= 0) & (voxel < cells)).all(1)
+    strides = torch.tensor(camera.strides, dtype=torch.int64, device=voxel.device)
+    frame = torch.div(rays[inside], camera.height * camera.width, rounding_mode="floor")
+    index = frame * camera.n_cells + (voxel[inside].to(torch.int64) * strides).sum(1)
+    grid = torch.zeros(batch * camera.n_cells, dtype=depth_maps.dtype, device=depth_maps.device)
+    grid[index] = 1.0
+    grid = grid.reshape(batch, *camera.grid_shape)
+    return grid if batched else grid[0]
