@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["GridRows", "grid_to_rows", "rows_to_grid", "softmax"]
+__all__ = ["GridRows", "check_labels", "grid_to_rows", "rows_to_grid", "softmax"]
 
 _FLOAT_DTYPES = (np.float16, np.float32, np.float64)
 

@@ -213,10 +213,12 @@ def _scan_eces(
         raise TypeError(f"probs: dtype {array.dtype} is not a float type")
     if not -array.ndim <= class_axis < array.ndim:
         raise ValueError(f"class_axis: {class_axis} is out of range for probs {array.shape}")
-    moved = np.moveaxis(array, class_axis, 0)
-    n_classes = moved.shape[0]
+    # Class axis last as a view; boolean indexing then gathers the scored voxels into
+    # C-ordered (n, K) rows in one pass, where row-wise argmax is fast.
+    last = np.moveaxis(array, class_axis, -1)
+    n_classes = last.shape[-1]
     target = np.asarray(gt)
-    if target.shape != moved.shape[1:]:
+    if target.shape != last.shape[:-1]:
         raise ValueError(
             f"gt: shape {target.shape} does not match probs {array.shape} without its class "
             f"axis {class_axis}"
@@ -224,10 +226,10 @@ def _scan_eces(
     _check_class_args(n_classes, empty_class, ignore_index)
     check_labels(target, n_classes, ignore_index, "gt")
     scored = target != ignore_index
-    rows = moved.reshape(n_classes, -1)[:, scored.reshape(-1)]
-    kept_target = target.reshape(-1)[scored.reshape(-1)]
-    prediction = rows.argmax(axis=0)
-    confidence = rows.max(axis=0).astype(np.float64)
+    rows = last[scored]
+    kept_target = target[scored]
+    prediction = rows.argmax(axis=1)
+    confidence = np.take_along_axis(rows, prediction[:, None], axis=1)[:, 0].astype(np.float64)
     if not np.isfinite(confidence).all():
         raise ValueError("probs: contains NaN or infinite values")
     correct = (prediction == kept_target).astype(np.float64)
