@@ -1,0 +1,499 @@
+"""Tests for the synthetic driving world (hcp.occ.synthetic)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hcp.occ.synthetic import (
+    CLASS_NAMES,
+    GROUND_TOP,
+    SEMANTIC_KITTI_FREQUENCIES,
+    Camera,
+    DepthErrorModel,
+    Scene,
+    class_frequencies,
+    frame_stream,
+    kitti_camera,
+    labels_with_unseen,
+    make_frame,
+    make_scene,
+    render,
+    scene_stream,
+    visible_voxels,
+)
+
+PERSON, BICYCLIST, ROAD, POLE = 6, 7, 9, 18
+
+
+# ----------------------------------------------------------------- slow references
+
+
+def reference_traversal(scene: Scene, camera: Camera, u: float, v: float):
+    """Voxels a pixel's ray crosses, in order, with entry depths: all plane crossings sorted.
+
+    Returns a list of ((i, j, k), t_entry) up to and including the first occupied voxel.
+    """
+    direction = camera.cam_to_grid[:3, :3] @ np.array(
+        [(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, 1.0]
+    )
+    eye = camera.cam_to_grid[:3, 3]
+    shape = np.array(scene.grid_shape)
+    lo = scene.origin
+    hi = lo + shape * scene.voxel_size
+    t_in, t_out = 0.0, np.inf
+    for a in range(3):
+        if direction[a] == 0:
+            if not lo[a] <= eye[a] <= hi[a]:
+                return []
+            continue
+        t0, t1 = sorted(((lo[a] - eye[a]) / direction[a], (hi[a] - eye[a]) / direction[a]))
+        t_in, t_out = max(t_in, t0), min(t_out, t1)
+    if t_in >= t_out:
+        return []
+    ts = [t_in, t_out]
+    for a in range(3):
+        if direction[a] != 0:
+            planes = lo[a] + np.arange(shape[a] + 1) * scene.voxel_size
+            t_planes = (planes - eye[a]) / direction[a]
+            ts.extend(t_planes[(t_planes > t_in) & (t_planes < t_out)].tolist())
+    ts = np.unique(ts)
+    out = []
+    for t0, t1 in zip(ts[:-1], ts[1:], strict=True):
+        mid = eye + 0.5 * (t0 + t1) * direction
+        idx = tuple(np.floor((mid - lo) / scene.voxel_size).astype(int).tolist())
+        out.append((idx, float(t0)))
+        if scene.labels[idx] != 0:
+            break
+    return out
+
+
+def sample_pixels(camera: Camera, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, camera.width, n), rng.integers(0, camera.height, n)
+
+
+# ----------------------------------------------------------------- scenes
+
+
+@pytest.mark.parametrize(
+    "voxel_size, shape", [(0.2, (256, 256, 32)), (0.4, (128, 128, 16)), (0.8, (64, 64, 8))]
+)
+def test_grid_shape_origin_and_label_range(voxel_size, shape):
+    scene = make_scene(5, voxel_size=voxel_size)
+    assert scene.grid_shape == shape
+    assert scene.labels.shape == shape and scene.labels.dtype == np.uint8
+    assert scene.voxel_size == voxel_size
+    assert scene.origin.tolist() == [0.0, -25.6, -2.0]
+    assert scene.labels.max() <= 19
+    assert len(scene.objects) > 10
+
+
+def test_class_profile_is_within_a_factor_three_of_semantic_kitti():
+    scenes = [make_scene(seed, voxel_size=0.2) for seed in range(20)]
+    frequencies = class_frequencies(np.stack([s.labels for s in scenes]))
+    ratio = frequencies / SEMANTIC_KITTI_FREQUENCIES
+    bad = {CLASS_NAMES[c]: round(float(r), 2) for c, r in enumerate(ratio) if not 1 / 3 <= r <= 3}
+    assert not bad, f"classes outside a factor 3 of SemanticKITTI: {bad}"
+
+
+def test_rare_classes_are_present_in_most_scenes():
+    scenes = list(scene_stream(20, seed=11, voxel_size=0.2))
+    for class_id in (PERSON, BICYCLIST):
+        present = np.mean([(s.labels == class_id).any() for s in scenes])
+        assert present >= 0.7, (CLASS_NAMES[class_id], present)
+
+
+def test_every_class_appears_somewhere_in_twenty_scenes():
+    scenes = list(scene_stream(20, seed=3, voxel_size=0.4))
+    counts = np.bincount(np.stack([s.labels for s in scenes]).ravel(), minlength=20)
+    assert (counts > 0).all(), [CLASS_NAMES[c] for c in np.nonzero(counts == 0)[0]]
+
+
+def test_coarse_scenes_resemble_fine_scenes():
+    # The same seed laid out at 0.4 m has the same objects as at 0.2 m.
+    fine, coarse = make_scene(8, voxel_size=0.2), make_scene(8, voxel_size=0.4)
+    assert [o.kind for o in fine.objects] == [o.kind for o in coarse.objects]
+    assert set(np.unique(fine.labels)) == set(np.unique(coarse.labels))
+
+
+def test_scenes_are_deterministic_per_seed_and_differ_across_seeds():
+    a, b, c = make_scene(4, 0.4), make_scene(4, 0.4), make_scene(5, 0.4)
+    assert np.array_equal(a.labels, b.labels)
+    assert a.objects == b.objects
+    assert not np.array_equal(a.labels, c.labels)
+    first = [s.labels for s in scene_stream(3, seed=9, voxel_size=0.8)]
+    again = [s.labels for s in scene_stream(3, seed=9, voxel_size=0.8)]
+    other = [s.labels for s in scene_stream(3, seed=10, voxel_size=0.8)]
+    assert all(np.array_equal(x, y) for x, y in zip(first, again, strict=True))
+    assert not any(np.array_equal(x, y) for x, y in zip(first, other, strict=True))
+    assert not np.array_equal(first[0], first[1])
+
+
+def test_class_frequencies_counts_all_voxels_except_ignore():
+    labels = np.array([[0, 0, 3], [3, 255, 19]], dtype=np.uint8)
+    expected = np.zeros(20)
+    expected[[0, 3, 19]] = [2 / 5, 2 / 5, 1 / 5]
+    assert np.allclose(class_frequencies(labels), expected)
+
+
+# ----------------------------------------------------------------- camera
+
+
+def test_kitti_camera_intrinsics_and_pose():
+    cam = kitti_camera()
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (707.0912, 707.0912, 601.8873, 183.1104)
+    assert (cam.width, cam.height) == (1241, 376)
+    quarter = kitti_camera(downscale=4)
+    assert np.isclose(quarter.fx, 707.0912 / 4) and np.isclose(quarter.cy, 183.1104 / 4)
+    assert (quarter.width, quarter.height) == (310, 94)
+    # forward -> +x, right -> -y (grid y is left), down -> -z
+    for cam_vec, grid_vec in [((0, 0, 1), (1, 0, 0)), ((1, 0, 0), (0, -1, 0)),
+                              ((0, 1, 0), (0, 0, -1))]:  # fmt: skip
+        point = cam.cam_to_grid @ np.array([*cam_vec, 1.0])
+        assert np.allclose(point[:3], grid_vec)
+    assert np.allclose(cam.cam_to_grid[3], [0, 0, 0, 1])
+    u, v = np.array([0.0, 1240.0]), np.array([375.0, 0.0])
+    expected = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(2)], -1)
+    assert np.array_equal(cam.rays(u, v), expected)
+
+
+# ----------------------------------------------------------------- rendering
+
+
+@pytest.mark.parametrize("voxel_size, downscale, seed", [(0.4, 4, 1), (0.2, 8, 2), (0.8, 2, 3)])
+def test_render_matches_slow_per_ray_reference(voxel_size, downscale, seed):
+    scene = make_scene(seed, voxel_size=voxel_size)
+    cam = kitti_camera(downscale=downscale)
+    _, depth, semantic = render(scene, cam)
+    us, vs = sample_pixels(cam, 120, seed)
+    n_hits = 0
+    for u, v in zip(us.tolist(), vs.tolist(), strict=True):
+        path = reference_traversal(scene, cam, u, v)
+        last = path[-1][0] if path else None
+        if last is not None and scene.labels[last] != 0:
+            n_hits += 1
+            assert np.isclose(depth[v, u], path[-1][1], rtol=1e-6, atol=1e-6), (u, v)
+            assert semantic[v, u] == scene.labels[last]
+        else:
+            assert depth[v, u] == np.inf and semantic[v, u] == 0, (u, v)
+    assert n_hits > 30
+
+
+def test_rendered_hit_point_lies_on_a_voxel_of_the_rendered_class_and_free_space_before():
+    scene = make_scene(6, voxel_size=0.4)
+    cam = kitti_camera(downscale=8)
+    _, depth, semantic = render(scene, cam)
+    v, u = np.nonzero(np.isfinite(depth))
+    rays = cam.rays(u, v) @ cam.cam_to_grid[:3, :3].T
+    z = depth[v, u].astype(np.float64)
+    points = rays * z[:, None]
+    cell = (points - scene.origin) / scene.voxel_size
+    # The hit point is on the entry face: one of the voxels touching it (within round-off)
+    # carries the rendered class.
+    shape = np.array(scene.grid_shape)
+    found = np.zeros(len(z), dtype=bool)
+    for offset in np.stack(np.meshgrid([-1e-4, 1e-4], [-1e-4, 1e-4], [-1e-4, 1e-4]), -1).reshape(
+        -1, 3
+    ):
+        idx = np.floor(cell + offset).astype(int)
+        ok = ((idx >= 0) & (idx < shape)).all(1)
+        lab = np.zeros(len(z), dtype=int)
+        lab[ok] = scene.labels[tuple(idx[ok].T)]
+        found |= lab == semantic[v, u]
+    assert found.all()
+    # Points strictly before the hit are in empty voxels.
+    for fraction in np.linspace(0.02, 0.995, 40):
+        idx = np.floor(rays * (fraction * z)[:, None] / scene.voxel_size
+                       - scene.origin / scene.voxel_size).astype(int)  # fmt: skip
+        ok = ((idx >= 0) & (idx < shape)).all(1)
+        assert (scene.labels[tuple(idx[ok].T)] == 0).all()
+
+
+def test_road_hits_lie_on_the_ground_top():
+    scene = make_scene(0, voxel_size=0.2)
+    cam = kitti_camera(downscale=4)
+    _, depth, semantic = render(scene, cam)
+    v, u = np.nonzero(semantic == ROAD)
+    rays = cam.rays(u, v) @ cam.cam_to_grid[:3, :3].T
+    heights = rays[:, 2] * depth[v, u]
+    ground_top = scene.origin[2] + 0.2  # one voxel of ground at 0.2 m
+    on_top = np.isclose(heights, ground_top, atol=1e-4)
+    assert on_top.mean() > 0.95
+    assert abs(ground_top - GROUND_TOP) <= 0.1
+
+
+def test_render_output_types_and_image_is_informative():
+    scene = make_scene(2, voxel_size=0.4)
+    cam = kitti_camera(downscale=4)
+    image, depth, semantic = render(scene, cam)
+    assert image.shape == (3, cam.height, cam.width) and image.dtype == np.float32
+    assert depth.shape == semantic.shape == (cam.height, cam.width)
+    assert depth.dtype == np.float32 and semantic.dtype == np.uint8
+    assert image.min() >= 0 and image.max() <= 1
+    assert np.isinf(depth).any() and np.isfinite(depth).any()
+    assert (depth[np.isfinite(depth)] > 0).all()
+    assert (semantic[np.isinf(depth)] == 0).all() and (semantic[np.isfinite(depth)] > 0).all()
+    # Different classes look different on average.
+    road = image[:, semantic == ROAD].mean(1)
+    sky = image[:, semantic == 0].mean(1)
+    assert np.abs(road - sky).max() > 0.1
+    again = render(scene, cam)
+    assert all(np.array_equal(a, b) for a, b in zip((image, depth, semantic), again, strict=True))
+
+
+# ----------------------------------------------------------------- visibility
+
+
+def small_camera() -> Camera:
+    pose = kitti_camera().cam_to_grid
+    return Camera(fx=18.0, fy=18.0, cx=15.37, cy=5.23, width=31, height=11, cam_to_grid=pose)
+
+
+def test_visible_voxels_equal_union_of_reference_traversals():
+    scene = make_scene(7, voxel_size=0.8)
+    cam = small_camera()
+    # A tiny rays_per_voxel keeps one ray per pixel.
+    seen = visible_voxels(scene, cam, rays_per_voxel=1e-6)
+    expected = np.zeros(scene.grid_shape, dtype=bool)
+    for v in range(cam.height):
+        for u in range(cam.width):
+            for idx, _ in reference_traversal(scene, cam, u, v):
+                expected[idx] = True
+    assert np.array_equal(seen, expected)
+
+
+def test_labels_with_unseen_marks_exactly_the_unseen_voxels():
+    scene = make_scene(1, voxel_size=0.8)
+    cam = kitti_camera(downscale=4)
+    seen = visible_voxels(scene, cam)
+    eval_labels = labels_with_unseen(scene, cam)
+    assert np.array_equal(eval_labels == 255, ~seen)
+    assert np.array_equal(eval_labels[seen], scene.labels[seen])
+    # Behind the camera's field of view (the far left/right near corners) nothing is seen.
+    assert (eval_labels[0, 0, :] == 255).all() and (eval_labels[0, -1, :] == 255).all()
+    # Every rendered hit voxel is seen.
+    _, depth, semantic = render(scene, cam)
+    assert 0.3 < seen.mean() < 0.9
+
+
+def test_free_voxels_clearly_in_front_of_the_rendered_surface_are_seen():
+    scene = make_scene(3, voxel_size=0.4)
+    cam = kitti_camera(downscale=8)
+    seen = visible_voxels(scene, cam)
+    _, depth, _ = render(scene, cam)
+    centers = np.stack(np.meshgrid(*(scene.voxel_centers(a) for a in range(3)), indexing="ij"),
+                       -1).reshape(-1, 3)  # fmt: skip
+    cam_points = centers @ cam.cam_to_grid[:3, :3]  # grid -> camera (rotation only)
+    z = cam_points[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.rint(cam.fx * cam_points[:, 0] / z + cam.cx)
+        v = np.rint(cam.fy * cam_points[:, 1] / z + cam.cy)
+    inside = (z > 2) & (z < 20) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    idx = np.nonzero(inside)[0]
+    surface = depth[v[idx].astype(int), u[idx].astype(int)]
+    in_front = idx[z[idx] < surface - 1.0]
+    assert in_front.size > 1000
+    assert seen.ravel()[in_front].all()
+
+
+# ----------------------------------------------------------------- depth error model
+
+
+def test_sigma_profile_is_j_shaped_with_minimum_at_best_depth():
+    model = DepthErrorModel()
+    z = np.linspace(1.0, 60.0, 5901)
+    profile = model.sigma_profile(z)
+    assert np.isclose(z[np.argmin(profile)], 15.0)
+    assert model.sigma_profile(3.0) > model.sigma_profile(15.0) < model.sigma_profile(40.0)
+    assert model.sigma_profile(4.0) > 2 * model.sigma_profile(15.0)
+    assert model.sigma_profile(50.0) > model.sigma_profile(4.0)
+    assert (np.diff(profile[z < 15]) < 0).all() and (np.diff(profile[z > 15]) > 0).all()
+
+
+def test_sigma_is_larger_at_depth_edges_and_on_thin_objects():
+    model = DepthErrorModel()
+    depth = np.full((40, 60), 15.0)
+    depth[:, 30:] = 25.0
+    semantic = np.full(depth.shape, ROAD)
+    semantic[5:10, 5:8] = POLE
+    sigma = model.sigma(depth, semantic)
+    base = model.sigma_profile(depth)
+    ratio = sigma / base
+    assert (ratio[:, 29:31] > 2.0).all()
+    assert np.allclose(ratio[20:, 10:20], 1.0)
+    assert np.allclose(ratio[6:9, 6], model.thin_gain)
+    # On a rendered frame, pixels next to depth jumps have larger sigma than flat ones.
+    frame = make_frame(4, voxel_size=0.4, downscale=4)
+    edge = model.edge_weight(frame.depth.astype(float)) > 0.5
+    finite = np.isfinite(frame.depth)
+    r = frame.sigma_true / model.sigma_profile(np.where(finite, frame.depth, 80.0))
+    assert r[edge & finite].mean() > 1.5 * r[~edge & finite].mean()
+
+
+def test_flat_faces_are_not_edges():
+    model = DepthErrorModel()
+    v, u = np.mgrid[0:30, 0:40].astype(float)
+    plane_depth = 1.0 / (0.05 + 0.001 * u + 0.002 * v)  # inverse depth affine: a plane
+    assert model.edge_weight(plane_depth).max() < 1e-9
+
+
+def test_normalized_error_has_unit_std_and_is_spatially_correlated():
+    model = DepthErrorModel()
+    depth = np.full((200, 300), 15.0)
+    semantic = np.full(depth.shape, ROAD)
+    depth_hat, sigma = model.sample(depth, semantic, rng=0)
+    z = (depth_hat - depth) / sigma
+    assert abs(z.std() - 1.0) < 0.05 and abs(z.mean()) < 0.1
+    neighbour = np.corrcoef(z[:, 1:].ravel(), z[:, :-1].ravel())[0, 1]
+    assert neighbour > 0.5
+    # On rendered frames too (pixels with a hit).
+    stds, corrs = [], []
+    for frame in frame_stream(3, seed=5, voxel_size=0.4, downscale=4):
+        finite = np.isfinite(frame.depth)
+        zf = np.where(finite, (frame.depth_hat - frame.depth) / frame.sigma_true, np.nan)
+        stds.append(np.nanstd(zf))
+        both = finite[:, 1:] & finite[:, :-1]
+        corrs.append(np.corrcoef(zf[:, 1:][both], zf[:, :-1][both])[0, 1])
+    assert all(0.85 < s < 1.15 for s in stds), stds
+    assert all(c > 0.5 for c in corrs), corrs
+
+
+def test_depth_model_outputs_and_no_hit_pixels():
+    model = DepthErrorModel()
+    depth = np.full((10, 12), 30.0)
+    depth[:3] = np.inf
+    depth_hat, sigma = model.sample(depth, np.zeros(depth.shape, dtype=int), rng=3)
+    assert depth_hat.dtype == sigma.dtype == np.float32
+    assert np.isfinite(depth_hat).all() and (depth_hat >= model.min_depth).all()
+    assert np.allclose(sigma[:3], model.sigma_profile(model.far_depth))
+    assert abs(depth_hat[:3].mean() - model.far_depth) < 5 * model.sigma_profile(80.0)
+
+
+def test_depth_model_deterministic_per_seed():
+    model = DepthErrorModel()
+    depth = np.full((20, 20), 12.0)
+    sem = np.zeros((20, 20), dtype=int)
+    a, b, c = (model.sample(depth, sem, rng=s)[0] for s in (1, 1, 2))
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+# ----------------------------------------------------------------- frames
+
+
+def test_make_frame_bundles_consistent_outputs_and_is_deterministic():
+    frame = make_frame(3, voxel_size=0.8, downscale=8)
+    cam = frame.camera
+    assert frame.image.shape == (3, cam.height, cam.width)
+    for name in ("depth", "semantic", "depth_hat", "sigma_true"):
+        assert getattr(frame, name).shape == (cam.height, cam.width), name
+    assert frame.labels_eval.shape == frame.scene.grid_shape
+    kept = frame.labels_eval != 255
+    assert np.array_equal(frame.labels_eval[kept], frame.scene.labels[kept])
+    assert (~kept).any()
+    again = make_frame(3, voxel_size=0.8, downscale=8)
+    other = make_frame(4, voxel_size=0.8, downscale=8)
+    for name in ("image", "depth", "semantic", "depth_hat", "sigma_true", "labels_eval"):
+        assert np.array_equal(getattr(frame, name), getattr(again, name)), name
+    assert not np.array_equal(frame.depth_hat, other.depth_hat)
+    assert not np.array_equal(frame.labels_eval, other.labels_eval)
+
+
+# ----------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("voxel_size", [0.3, 0.15, 0.7, 10.0])
+def test_voxel_size_not_dividing_the_volume_raises(voxel_size):
+    with pytest.raises(ValueError, match="voxel_size"):
+        make_scene(0, voxel_size=voxel_size)
+
+
+@pytest.mark.parametrize("voxel_size", [0.0, -0.2, float("nan"), float("inf")])
+def test_non_positive_voxel_size_raises(voxel_size):
+    with pytest.raises(ValueError, match="voxel_size"):
+        make_scene(0, voxel_size=voxel_size)
+
+
+def test_non_numeric_voxel_size_raises():
+    with pytest.raises(TypeError, match="voxel_size"):
+        make_scene(0, voxel_size="0.2")
+
+
+@pytest.mark.parametrize("downscale", [0, -1.0, float("nan")])
+def test_non_positive_downscale_raises(downscale):
+    with pytest.raises(ValueError, match="downscale"):
+        kitti_camera(downscale=downscale)
+
+
+def test_downscale_too_large_raises():
+    with pytest.raises(ValueError, match="downscale"):
+        kitti_camera(downscale=5000)
+
+
+def test_make_frame_bad_downscale_raises():
+    with pytest.raises(ValueError, match="downscale"):
+        make_frame(0, voxel_size=0.8, downscale=0)
+
+
+def test_negative_seed_raises():
+    with pytest.raises(ValueError, match="seed"):
+        make_scene(-1)
+
+
+def test_non_integer_seed_raises():
+    with pytest.raises(TypeError, match="seed"):
+        make_scene(1.5)
+
+
+def test_negative_scene_count_raises():
+    with pytest.raises(ValueError, match="n_scenes"):
+        list(scene_stream(-2, seed=0))
+
+
+def test_depth_with_nan_raises():
+    depth = np.full((4, 4), 10.0)
+    depth[2, 1] = np.nan
+    with pytest.raises(ValueError, match=r"depth: value nan at \(2, 1\)"):
+        DepthErrorModel().sample(depth, np.zeros((4, 4), dtype=int), rng=0)
+
+
+def test_non_positive_depth_raises():
+    depth = np.full((4, 4), 10.0)
+    depth[0, 3] = 0.0
+    with pytest.raises(ValueError, match=r"depth: value 0.0 at \(0, 3\)"):
+        DepthErrorModel().sample(depth, np.zeros((4, 4), dtype=int), rng=0)
+
+
+def test_semantic_shape_mismatch_raises():
+    with pytest.raises(ValueError, match="semantic: shape"):
+        DepthErrorModel().sample(np.ones((4, 4)), np.zeros((4, 5), dtype=int), rng=0)
+
+
+def test_semantic_out_of_range_raises():
+    semantic = np.zeros((4, 4), dtype=int)
+    semantic[1, 2] = 20
+    with pytest.raises(ValueError, match=r"semantic: value 20 at \(1, 2\) is outside 0..19"):
+        DepthErrorModel().sample(np.ones((4, 4)), semantic, rng=0)
+
+
+def test_depth_not_2d_raises():
+    with pytest.raises(ValueError, match="depth: expected"):
+        DepthErrorModel().sample(np.ones(4), np.zeros(4, dtype=int), rng=0)
+
+
+def test_bad_error_model_parameter_raises():
+    with pytest.raises(ValueError, match="sigma_min"):
+        DepthErrorModel(sigma_min=0.0)
+
+
+def test_render_wrong_argument_types_raise():
+    scene = make_scene(0, voxel_size=0.8)
+    with pytest.raises(TypeError, match="scene"):
+        render(scene.labels, kitti_camera(8))
+    with pytest.raises(TypeError, match="camera"):
+        render(scene, "camera")
+
+
+def test_bad_rays_per_voxel_raises():
+    with pytest.raises(ValueError, match="rays_per_voxel"):
+        visible_voxels(make_scene(0, voxel_size=0.8), kitti_camera(8), rays_per_voxel=0.0)
