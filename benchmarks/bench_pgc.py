@@ -99,7 +99,9 @@ def run(device: torch.device, quick: bool, repeats: int) -> dict[str, float]:
 
     crossings = ray_voxel_crossings(mean, sigma, *arguments)
     n_crossings = crossings.voxel.numel()
-    values = crossings.mass.clone()
+    # Standardized segment ends, the values PGC itself feeds to ndtr.
+    ray = crossings.ray
+    values = (crossings.z_end - mean.reshape(-1)[ray]) / sigma.reshape(-1)[ray]
     index = crossings.voxel
     grid = torch.zeros(math.prod(GRID_SHAPE), dtype=mean.dtype, device=device)
 

@@ -24,6 +24,7 @@ those rays a prefix, so no per-column gather is needed.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -91,34 +92,33 @@ class _Camera:
         return (y * z, z, 1)
 
 
-def _ray_lines(camera: _Camera, ray_ids: Tensor) -> tuple[Tensor, Tensor]:
-    """Voxel-unit lines ``q(z) = a + z b`` of the given flat pixel indices, ``(R, 3)`` each."""
-    pixels = camera.height * camera.width
-    frame = torch.div(ray_ids, pixels, rounding_mode="floor")
-    pixel = ray_ids - frame * pixels
-    row = torch.div(pixel, camera.width, rounding_mode="floor")
-    column = pixel - row * camera.width
-    dtype = camera.origin.dtype
-    fx, fy, cx, cy = camera.intrinsics[frame].unbind(1)
-    ray_x = (column.to(dtype) - cx) / fx
-    ray_y = (row.to(dtype) - cy) / fy
+def _pixel_lines(camera: _Camera, frame: int, rows: slice) -> tuple[Tensor, Tensor]:
+    """Voxel-unit lines ``q(z) = a + z b`` of the pixels in some image rows of one frame.
+
+    Returns ``a`` as ``(3, 1)`` (shared by all rays of the frame) and ``b`` as ``(3, n_pixels)``.
+    """
+    dtype, device = camera.origin.dtype, camera.origin.device
+    fx, fy, cx, cy = camera.intrinsics[frame]
+    ray_x = (torch.arange(camera.width, dtype=dtype, device=device) - cx) / fx
+    row_ids = torch.arange(rows.start, rows.stop, dtype=dtype, device=device)
+    ray_y = (row_ids - cy) / fy
     transform = camera.cam_to_grid[frame]
-    rotation = transform[:, :3, :3]
-    scale = 1.0 / camera.voxel_size
-    direction = (
-        rotation[:, :, 0] * ray_x[:, None] + rotation[:, :, 1] * ray_y[:, None] + rotation[:, :, 2]
-    ) * scale
-    centre = (transform[:, :3, 3] - camera.origin) * scale
-    return centre, direction
+    rotation = transform[:3, :3] / camera.voxel_size
+    slope = (
+        rotation[:, 0, None, None] * ray_x + rotation[:, 1, None, None] * ray_y[:, None]
+        + rotation[:, 2, None, None]
+    )
+    start = (transform[:3, 3] - camera.origin) / camera.voxel_size
+    return start[:, None], slope.reshape(3, -1)
 
 
 @dataclass
 class _OtherAxis:
     """An axis other than a pass's own, as needed to locate and end that pass's segments."""
 
-    start: Tensor  # a_k
+    start: Tensor  # a_k, 0-d (the camera centre is shared by the rays of a frame)
     slope: Tensor  # b_k
-    plane_shift: Tensor  # u_k - a_k, with u_k = 1 if the ray moves up axis k else 0
+    plane_shift: Tensor  # u_k - a_k, with u_k = 1 if the ray moves up axis k (or b_k = 0)
     inverse_slope: Tensor  # 1 / b_k (inf where b_k == 0)
     stride: int
     top: int
@@ -128,27 +128,27 @@ class _OtherAxis:
 class _Pass:
     """Segments that start at a crossing of one axis; rays sorted by that axis' crossings."""
 
-    rows: Tensor  # positions of these rays in the chunk's valid-ray arrays
+    rows: Tensor  # positions of these rays in the plan's ray arrays
     active: list[int]  # active[j]: how many (leading) rays have a j-th crossing
     first: Tensor  # A_i: camera depth of the first crossing
     spacing: Tensor  # D_i
-    base_index: Tensor  # flat voxel index after the first crossing, other axes excluded
+    base_index: Tensor  # flat voxel index after the first crossing, other axes left out
     index_step: Tensor  # s_i * stride_i
     others: list[_OtherAxis]
     window_end: Tensor
-    inv_sigma: Tensor
-    shift: Tensor  # -d / sigma, so that t = z / sigma + shift
-    end_is_free: Tensor  # the window end is d + k sigma (moves with d, sigma)
+    erfc_scale: Tensor
+    erfc_offset: Tensor
+    end_is_free: Tensor  # the window end is d + k sigma (moves with d and sigma)
 
 
 @dataclass
 class _Plan:
-    """Traversal of one chunk of rays: the valid rays, their first segments and three passes."""
+    """Traversal of a group of frames: the usable rays, their first segments and three passes."""
 
     rays: Tensor  # flat pixel indices (into B*H*W) of the rays that deposit mass
-    inv_sigma: Tensor
-    shift: Tensor
-    first_index: Tensor  # flat voxel index of the segment that starts at z_0
+    erfc_scale: Tensor  # Φ((z - d) / σ) = erfc(z * erfc_scale + erfc_offset) / 2
+    erfc_offset: Tensor
+    first_index: Tensor  # flat voxel index of the segment that starts at z_0 (index dtype)
     first_start: Tensor  # z_0
     first_end: Tensor
     start_is_free: Tensor  # z_0 is d - k sigma
@@ -156,79 +156,95 @@ class _Plan:
     passes: list[_Pass]
 
 
-def _plan(camera: _Camera, mean: Tensor, sigma: Tensor, offset: int, truncate: float) -> _Plan:
-    """Set up the arithmetic traversal of the rays ``offset ..`` (``mean``/``sigma`` flat)."""
+def _index_dtype(dtype: torch.dtype, n_indices: int) -> torch.dtype:
+    """Float dtype in which flat voxel indices below ``n_indices`` are exact integers."""
+    exact_up_to = {torch.float32: 2**24, torch.float64: 2**53}[dtype]
+    return dtype if n_indices <= exact_up_to else torch.float64
+
+
+def _plan(
+    camera: _Camera, mean: Tensor, sigma: Tensor, frame: int, rows: slice, truncate: float,
+    index_dtype: torch.dtype, for_gradient: bool = False,
+) -> _Plan:
+    """Set up the arithmetic traversal of some image rows of a frame (flat mean and sigma)."""
     dtype, device = mean.dtype, mean.device
     usable = torch.isfinite(mean) & (mean > 0) & torch.isfinite(sigma) & (sigma > 0)
-    rows = torch.nonzero(usable).squeeze(1)
-    depth, spread = mean[rows], sigma[rows]
-    rays = rows + offset
-    start, slope = _ray_lines(camera, rays)
+    pixels = torch.nonzero(usable).squeeze(1)
+    depth, spread = mean.index_select(0, pixels), sigma.index_select(0, pixels)
+    start, all_slope = _pixel_lines(camera, frame, rows)
+    slope = all_slope.index_select(1, pixels)  # (3, R); start is (3, 1)
 
-    cells = torch.tensor(camera.grid_shape, dtype=dtype, device=device)
+    # Window: [d - k sigma, d + k sigma] ∩ {z >= 0} ∩ the grid box.
+    cells = torch.tensor(camera.grid_shape, dtype=dtype, device=device)[:, None]
     flat = slope == 0
-    inverse_slope = torch.where(flat, torch.full_like(slope, math.inf), slope.reciprocal())
+    inverse_slope = torch.where(flat, math.inf, slope.reciprocal())
     at_low = -start * inverse_slope
     at_high = (cells - start) * inverse_slope
     inside = (start >= 0) & (start < cells)
     never = torch.where(inside, -math.inf, math.inf).to(dtype)
-    enter = torch.where(flat, never, torch.minimum(at_low, at_high)).amax(1)
-    leave = torch.where(flat, -never, torch.maximum(at_low, at_high)).amin(1)
+    enter = torch.where(flat, never, torch.minimum(at_low, at_high)).amax(0)
+    leave = torch.where(flat, -never, torch.maximum(at_low, at_high)).amin(0)
     window_low = depth - truncate * spread
     window_high = depth + truncate * spread
     z_start = torch.maximum(window_low.clamp_min(0), enter)
     z_end = torch.minimum(window_high, leave)
-
     crossed = z_start < z_end
     if not bool(crossed.all()):
         keep = torch.nonzero(crossed).squeeze(1)
-        rays, depth, spread, start, slope = rays[keep], depth[keep], spread[keep], start[keep], slope[keep]
-        inverse_slope, z_start, z_end = inverse_slope[keep], z_start[keep], z_end[keep]
-        enter, leave = enter[keep], leave[keep]
-        window_low, window_high = window_low[keep], window_high[keep]
+        pixels, depth, spread, z_start, z_end, enter, leave, window_low, window_high = (
+            x.index_select(0, keep)
+            for x in (pixels, depth, spread, z_start, z_end, enter, leave, window_low, window_high)
+        )
+        slope, inverse_slope = slope.index_select(1, keep), inverse_slope.index_select(1, keep)
     start_is_free = window_low >= enter.clamp_min(0)
     end_is_free = window_high <= leave
 
+    # Voxels at both window ends, and the arithmetic progressions of plane crossings.
     top = cells - 1
-    first_voxel = torch.minimum(torch.addcmul(start, slope, z_start[:, None]).floor_().clamp_min_(0), top)
-    last_voxel = torch.minimum(torch.addcmul(start, slope, z_end[:, None]).floor_().clamp_min_(0), top)
+    first_voxel = torch.minimum(torch.addcmul(start, slope, z_start).floor_().clamp_min_(0), top)
+    last_voxel = torch.minimum(torch.addcmul(start, slope, z_end).floor_().clamp_min_(0), top)
     crossings = (last_voxel - first_voxel).abs_().to(torch.int64)
     upward = slope >= 0
-    plane_offset = upward.to(dtype)
-    plane_shift = plane_offset - start
+    plane_shift = upward.to(dtype) - start
     first_crossing = (first_voxel + plane_shift) * inverse_slope
     spacing = inverse_slope.abs()
+    direction = torch.where(upward, 1.0, -1.0).to(index_dtype)
 
-    pixels = camera.height * camera.width
-    frame_base = torch.div(rays, pixels, rounding_mode="floor") * camera.n_cells
-    strides = torch.tensor(camera.strides, dtype=torch.int64, device=device)
-    voxel_ids = first_voxel.to(torch.int64)
-    first_index = frame_base + (voxel_ids * strides).sum(1)
-    nearest = first_crossing.amin(1)
+    frame_base = frame * camera.n_cells
+    strides = torch.tensor(camera.strides, dtype=index_dtype, device=device)[:, None]
+    voxel_offset = first_voxel.to(index_dtype) * strides
+    first_index = frame_base + voxel_offset.sum(0)
+    nearest = first_crossing.amin(0)
     first_end = torch.minimum(nearest, z_end)
     first_end_is_free = (nearest >= z_end) & end_is_free
     torch.maximum(first_end, z_start, out=first_end)
 
-    inv_sigma = spread.reciprocal()
-    shift = -depth * inv_sigma
-    direction = torch.where(upward, 1, -1).to(torch.int64)
+    erfc_scale = (spread * -math.sqrt(2.0)).reciprocal_()
+    erfc_offset = depth * -erfc_scale
 
+    # A stable ascending sort of small integers is a fast radix sort; it keeps rays of equal
+    # crossing counts in raster order, so the gathers below read memory nearly in sequence.
+    key_dtype = torch.int16 if max(camera.grid_shape) < 2**15 else torch.int32
+    sort_keys = crossings.neg().to(key_dtype)
     passes = []
     for axis in range(3):
-        counts, order = torch.sort(crossings[:, axis], descending=True)
-        n_rows = int((counts > 0).sum())
+        keys, order = torch.sort(sort_keys[axis], stable=True)
+        n_rows = int((keys < 0).sum())
         if n_rows == 0:
             continue
-        order, counts = order[:n_rows], counts[:n_rows]
-        at_most = torch.bincount(counts).cumsum(0)[:-1]
-        active = (n_rows - at_most).tolist()
-        axis_step = direction[order, axis] * camera.strides[axis]
+        order, counts = order[:n_rows], keys[:n_rows].neg().to(torch.int64)
+        active = (n_rows - torch.bincount(counts).cumsum(0)[:-1]).tolist()
+
+        def pick(values: Tensor, order: Tensor = order) -> Tensor:
+            return values.index_select(0, order)
+
+        axis_step = direction[axis] * camera.strides[axis]
         others = [
             _OtherAxis(
-                start=start[order, k].contiguous(),
-                slope=slope[order, k].contiguous(),
-                plane_shift=plane_shift[order, k].contiguous(),
-                inverse_slope=inverse_slope[order, k].contiguous(),
+                start=start[k, 0],
+                slope=pick(slope[k]),
+                plane_shift=pick(plane_shift[k]),
+                inverse_slope=pick(inverse_slope[k]),
                 stride=camera.strides[k],
                 top=camera.grid_shape[k] - 1,
             )
@@ -239,22 +255,21 @@ def _plan(camera: _Camera, mean: Tensor, sigma: Tensor, offset: int, truncate: f
             _Pass(
                 rows=order,
                 active=active,
-                first=first_crossing[order, axis].contiguous(),
-                spacing=spacing[order, axis].contiguous(),
-                base_index=frame_base[order] + voxel_ids[order, axis] * camera.strides[axis]
-                + axis_step,
-                index_step=axis_step,
+                first=pick(first_crossing[axis]),
+                spacing=pick(spacing[axis]),
+                base_index=pick(frame_base + voxel_offset[axis] + axis_step),
+                index_step=pick(axis_step),
                 others=others,
-                window_end=z_end[order],
-                inv_sigma=inv_sigma[order],
-                shift=shift[order],
-                end_is_free=end_is_free[order],
+                window_end=pick(z_end),
+                erfc_scale=pick(erfc_scale),
+                erfc_offset=pick(erfc_offset),
+                end_is_free=pick(end_is_free) if for_gradient else end_is_free[:0],
             )
         )
     return _Plan(
-        rays=rays,
-        inv_sigma=inv_sigma,
-        shift=shift,
+        rays=pixels + (frame * camera.height * camera.width + rows.start * camera.width),
+        erfc_scale=erfc_scale,
+        erfc_offset=erfc_offset,
         first_index=first_index,
         first_start=z_start,
         first_end=first_end,
@@ -264,35 +279,55 @@ def _plan(camera: _Camera, mean: Tensor, sigma: Tensor, offset: int, truncate: f
     )
 
 
-def _column(step: _Pass, j: int, m: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _column(
+    step: _Pass, j: int, m: int, for_gradient: bool = False
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
     """Segments that start at the ``j``-th crossing of the pass' axis, for its first ``m`` rays.
 
-    Returns the flat voxel index, start and end depth of each segment and whether the end is
-    the window end ``z_1``.
+    Returns the flat voxel index, the start and end depth of each segment, and (only
+    ``for_gradient``) whether the end is the window end ``z_1``. Without ``for_gradient`` an
+    end can fall a rounding error before its start; the mass is then clamped to 0 instead.
     """
     z = torch.add(step.first[:m], step.spacing[:m], alpha=j)
     end = z + step.spacing[:m]
     index = torch.add(step.base_index[:m], step.index_step[:m], alpha=j)
     for other in step.others:
-        voxel = torch.addcmul(other.start[:m], other.slope[:m], z).floor_().clamp_(0, other.top)
-        torch.minimum(end, (voxel + other.plane_shift[:m]).mul_(other.inverse_slope[:m]), out=end)
-        index += voxel.to(torch.int64) * other.stride
+        voxel = torch.addcmul(other.start, other.slope[:m], z).floor_().clamp_(0, other.top)
+        index.add_(voxel, alpha=other.stride)
+        next_crossing = voxel.add_(other.plane_shift[:m]).mul_(other.inverse_slope[:m])
+        torch.minimum(end, next_crossing, out=end)
     window_end = step.window_end[:m]
-    at_window_end = end >= window_end
+    at_window_end = None
+    if for_gradient:
+        at_window_end = end >= window_end
     torch.minimum(end, window_end, out=end)
-    torch.maximum(end, z, out=end)
-    return index, z, end, at_window_end
+    if for_gradient:
+        torch.maximum(end, z, out=end)
+    return index.to(torch.int64), z, end, at_window_end
 
 
-def _segment_mass(start: Tensor, end: Tensor, inv_sigma: Tensor, shift: Tensor) -> Tensor:
-    """Gaussian mass ``Φ(t_end) - Φ(t_start)`` of segments, ``t = (z - d) / σ``."""
-    mass = torch.special.ndtr(torch.addcmul(shift, end, inv_sigma))
-    mass -= torch.special.ndtr(torch.addcmul(shift, start, inv_sigma))
+def _twice_mass(start: Tensor, end: Tensor, scale: Tensor, offset: Tensor) -> Tensor:
+    """``2 (Φ(t_end) - Φ(t_start))``, ``t = (z - d) / σ``, through the vectorized ``erfc``."""
+    mass = torch.erfc(torch.addcmul(offset, end, scale))
+    mass -= torch.erfc(torch.addcmul(offset, start, scale))
     return mass.clamp_min_(0)
 
 
-def _chunks(total: int, ray_chunk: int) -> range:
-    return range(0, total, ray_chunk)
+def _plans(
+    camera: _Camera, mean: Tensor, sigma: Tensor, truncate: float, ray_chunk: int, batch: int,
+    for_gradient: bool = False,
+) -> Iterator[_Plan]:
+    """Plans for every frame, in chunks of whole image rows of at most ``ray_chunk`` pixels."""
+    width, height = camera.width, camera.height
+    index_dtype = _index_dtype(mean.dtype, batch * camera.n_cells)
+    rows_per_chunk = max(1, ray_chunk // width)
+    for frame in range(batch):
+        for first_row in range(0, height, rows_per_chunk):
+            rows = slice(first_row, min(height, first_row + rows_per_chunk))
+            offset = frame * height * width
+            pixels = slice(offset + rows.start * width, offset + rows.stop * width)
+            yield _plan(camera, mean[pixels], sigma[pixels], frame, rows, truncate, index_dtype,
+                        for_gradient)
 
 
 def _deposit(
@@ -300,67 +335,63 @@ def _deposit(
 ) -> Tensor:
     """Unclamped sum of Eq. 1 over all rays, flat ``(batch * X * Y * Z,)``."""
     grid = torch.zeros(batch * camera.n_cells, dtype=mean.dtype, device=mean.device)
-    for offset in _chunks(mean.numel(), ray_chunk):
-        plan = _plan(camera, mean[offset : offset + ray_chunk], sigma[offset : offset + ray_chunk],
-                     offset, truncate)
-        grid.index_add_(
-            0,
-            plan.first_index,
-            _segment_mass(plan.first_start, plan.first_end, plan.inv_sigma, plan.shift),
-        )
+    for plan in _plans(camera, mean, sigma, truncate, ray_chunk, batch):
+        mass = _twice_mass(plan.first_start, plan.first_end, plan.erfc_scale, plan.erfc_offset)
+        grid.index_add_(0, plan.first_index.to(torch.int64), mass, alpha=0.5)
         for step in plan.passes:
             for j, m in enumerate(step.active):
                 index, z, end, _ = _column(step, j, m)
-                grid.index_add_(0, index, _segment_mass(z, end, step.inv_sigma[:m], step.shift[:m]))
+                mass = _twice_mass(z, end, step.erfc_scale[:m], step.erfc_offset[:m])
+                grid.index_add_(0, index, mass, alpha=0.5)
     return grid
 
 
 def _mass_partials(
     start: Tensor,
     end: Tensor,
-    inv_sigma: Tensor,
-    shift: Tensor,
+    scale: Tensor,
+    offset: Tensor,
     start_free: Tensor | None,
     end_free: Tensor,
 ) -> tuple[Tensor, Tensor]:
     """∂mass/∂d and ∂mass/∂σ of segments; an end at ``d ± kσ`` has constant ``t = ±k``."""
-    t_start = torch.addcmul(shift, start, inv_sigma)
-    t_end = torch.addcmul(shift, end, inv_sigma)
-    density_start = torch.exp(-0.5 * t_start.square()) * _INV_SQRT_2PI
-    density_end = torch.exp(-0.5 * t_end.square()) * _INV_SQRT_2PI
+    u_start = torch.addcmul(offset, start, scale)  # u = -t / sqrt(2)
+    u_end = torch.addcmul(offset, end, scale)
+    density_start = torch.exp(-u_start.square()) * _INV_SQRT_2PI
+    density_end = torch.exp(-u_end.square()) * _INV_SQRT_2PI
     density_end.masked_fill_(end_free, 0)
     if start_free is not None:
         density_start.masked_fill_(start_free, 0)
+    inv_sigma = scale * -math.sqrt(2.0)
     d_mean = (density_start - density_end) * inv_sigma
-    d_sigma = (t_start * density_start - t_end * density_end) * inv_sigma
+    d_sigma = (u_end * density_end - u_start * density_start) * (math.sqrt(2.0) * inv_sigma)
     return d_mean, d_sigma
 
 
 def _deposit_backward(
-    camera: _Camera, mean: Tensor, sigma: Tensor, truncate: float, ray_chunk: int,
+    camera: _Camera, mean: Tensor, sigma: Tensor, truncate: float, ray_chunk: int, batch: int,
     grad_grid: Tensor,
 ) -> tuple[Tensor, Tensor]:
     """Gradients of ``sum(grad_grid * _deposit(...))`` w.r.t. the flat mean and sigma."""
     grad_mean = torch.zeros_like(mean)
     grad_sigma = torch.zeros_like(sigma)
-    for offset in _chunks(mean.numel(), ray_chunk):
-        plan = _plan(camera, mean[offset : offset + ray_chunk], sigma[offset : offset + ray_chunk],
-                     offset, truncate)
-        weight = grad_grid[plan.first_index]
+    for plan in _plans(camera, mean, sigma, truncate, ray_chunk, batch, for_gradient=True):
+        weight = grad_grid[plan.first_index.to(torch.int64)]
         d_mean, d_sigma = _mass_partials(
-            plan.first_start, plan.first_end, plan.inv_sigma, plan.shift,
+            plan.first_start, plan.first_end, plan.erfc_scale, plan.erfc_offset,
             plan.start_is_free, plan.first_end_is_free,
         )
         ray_mean = weight * d_mean
         ray_sigma = weight * d_sigma
         for step in plan.passes:
-            pass_mean = torch.zeros_like(step.inv_sigma)
-            pass_sigma = torch.zeros_like(step.inv_sigma)
+            pass_mean = torch.zeros_like(step.erfc_scale)
+            pass_sigma = torch.zeros_like(step.erfc_scale)
             for j, m in enumerate(step.active):
-                index, z, end, at_window_end = _column(step, j, m)
-                end_free = at_window_end & step.end_is_free[:m]
+                index, z, end, at_window_end = _column(step, j, m, for_gradient=True)
+                assert at_window_end is not None
                 d_mean, d_sigma = _mass_partials(
-                    z, end, step.inv_sigma[:m], step.shift[:m], None, end_free
+                    z, end, step.erfc_scale[:m], step.erfc_offset[:m], None,
+                    at_window_end & step.end_is_free[:m],
                 )
                 weight = grad_grid[index]
                 pass_mean[:m] += weight * d_mean
@@ -381,14 +412,14 @@ class _GaussianRayMass(torch.autograd.Function):
         ray_chunk: int, batch: int,
     ) -> Tensor:
         ctx.save_for_backward(mean, sigma)
-        ctx.camera, ctx.truncate, ctx.ray_chunk = camera, truncate, ray_chunk
+        ctx.settings = (camera, truncate, ray_chunk, batch)
         return _deposit(camera, mean, sigma, truncate, ray_chunk, batch)
 
     @staticmethod
     def backward(ctx: Any, grad_grid: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         mean, sigma = ctx.saved_tensors
         grad_mean, grad_sigma = _deposit_backward(
-            ctx.camera, mean, sigma, ctx.truncate, ctx.ray_chunk, grad_grid.contiguous()
+            *((ctx.settings[0], mean, sigma) + ctx.settings[1:]), grad_grid.contiguous()
         )
         return (
             grad_mean if ctx.needs_input_grad[0] else None,
@@ -536,18 +567,18 @@ def ray_voxel_crossings(
     k = check_truncate(truncate)
     flat_mean = mean_maps.detach().reshape(-1).contiguous()
     flat_sigma = sigma_maps.detach().reshape(-1).contiguous()
+    batch = mean_maps.shape[0]
     parts: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor]] = []
-    for offset in _chunks(flat_mean.numel(), DEFAULT_RAY_CHUNK):
-        plan = _plan(camera, flat_mean[offset : offset + DEFAULT_RAY_CHUNK],
-                     flat_sigma[offset : offset + DEFAULT_RAY_CHUNK], offset, k)
-        mass = _segment_mass(plan.first_start, plan.first_end, plan.inv_sigma, plan.shift)
-        parts.append((plan.first_index, plan.rays, plan.first_start, plan.first_end, mass))
+    for plan in _plans(camera, flat_mean, flat_sigma, k, DEFAULT_RAY_CHUNK, batch):
+        mass = _twice_mass(plan.first_start, plan.first_end, plan.erfc_scale, plan.erfc_offset)
+        parts.append((plan.first_index.to(torch.int64), plan.rays, plan.first_start,
+                      plan.first_end, mass * 0.5))
         for step in plan.passes:
             rays = plan.rays[step.rows]
             for j, m in enumerate(step.active):
                 index, z, end, _ = _column(step, j, m)
-                mass = _segment_mass(z, end, step.inv_sigma[:m], step.shift[:m])
-                parts.append((index, rays[:m], z, end, mass))
+                mass = _twice_mass(z, end, step.erfc_scale[:m], step.erfc_offset[:m])
+                parts.append((index, rays[:m], z, end, mass * 0.5))
     voxel, ray, z_start, z_end, mass = (torch.cat(column) for column in zip(*parts, strict=True))
     return RayVoxelCrossings(voxel, ray, z_start, z_end, mass)
 
@@ -578,13 +609,16 @@ def binary_voxel_grid(
     batch = depth_maps.shape[0]
     flat = depth_maps.detach().reshape(-1)
     rays = torch.nonzero(torch.isfinite(flat) & (flat > 0)).squeeze(1)
-    start, slope = _ray_lines(camera, rays)
-    voxel = torch.addcmul(start, slope, flat[rays][:, None]).floor_()
-    cells = torch.tensor(camera.grid_shape, dtype=voxel.dtype, device=voxel.device)
-    inside = ((voxel >= 0) & (voxel < cells)).all(1)
-    strides = torch.tensor(camera.strides, dtype=torch.int64, device=voxel.device)
+    lines = [_pixel_lines(camera, frame, slice(0, camera.height)) for frame in range(batch)]
+    start = torch.cat([line[0].expand_as(line[1]) for line in lines], 1)
+    slope = torch.cat([line[1] for line in lines], 1)
+    voxel = torch.addcmul(start.index_select(1, rays), slope.index_select(1, rays), flat[rays])
+    voxel = voxel.floor_()
+    cells = torch.tensor(camera.grid_shape, dtype=voxel.dtype, device=voxel.device)[:, None]
+    inside = ((voxel >= 0) & (voxel < cells)).all(0)
+    strides = torch.tensor(camera.strides, dtype=torch.int64, device=voxel.device)[:, None]
     frame = torch.div(rays[inside], camera.height * camera.width, rounding_mode="floor")
-    index = frame * camera.n_cells + (voxel[inside].to(torch.int64) * strides).sum(1)
+    index = frame * camera.n_cells + (voxel[:, inside].to(torch.int64) * strides).sum(0)
     grid = torch.zeros(batch * camera.n_cells, dtype=depth_maps.dtype, device=depth_maps.device)
     grid[index] = 1.0
     grid = grid.reshape(batch, *camera.grid_shape)
