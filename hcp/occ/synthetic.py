@@ -194,9 +194,11 @@ class _Painter:
         self.origin = VOLUME_ORIGIN
         self.shape = labels.shape
 
-    def _span(self, lo: float, hi: float, axis: int) -> slice | None:
+    def _span(self, lo: float, hi: float, axis: int, inset: int = 0) -> slice | None:
         # A voxel belongs to the box when its centre does; a box thinner than a voxel still
-        # gets the voxel holding its middle, so thin objects survive on coarse grids.
+        # gets the voxel holding its middle, so thin objects survive on coarse grids. The
+        # inset (for hollowing) is applied before clipping to the volume, so a box running
+        # out of the volume stays open there.
         scaled_lo = (lo - self.origin[axis]) / self.voxel_size
         scaled_hi = (hi - self.origin[axis]) / self.voxel_size
         start = int(np.floor(scaled_lo + 0.5))
@@ -204,11 +206,11 @@ class _Painter:
         if stop <= start:
             start = int(np.floor(0.5 * (scaled_lo + scaled_hi)))
             stop = start + 1
-        start, stop = max(start, 0), min(stop, self.shape[axis])
+        start, stop = max(start + inset, 0), min(stop - inset, self.shape[axis])
         return slice(start, stop) if stop > start else None
 
-    def spans(self, lo, hi) -> tuple[slice, slice, slice] | None:
-        out = tuple(self._span(lo[a], hi[a], a) for a in range(3))
+    def spans(self, lo, hi, insets=(0, 0, 0)) -> tuple[slice, slice, slice] | None:
+        out = tuple(self._span(lo[a], hi[a], a, insets[a]) for a in range(3))
         return None if any(s is None for s in out) else out  # type: ignore[return-value]
 
     def box(self, lo, hi, class_id: int, shell: bool = False, only_empty: bool = False) -> None:
@@ -223,16 +225,16 @@ class _Painter:
         if shell:
             self.clear_interior(lo, hi)
 
-    def clear_interior(self, lo, hi) -> None:
+    def clear_interior(self, lo, hi, open_bottom: bool = False) -> None:
         # Hollow objects: SemanticKITTI labels come from accumulated LiDAR surfaces, so large
-        # objects are shells; the cleared core is never visible from outside anyway.
-        spans = self.spans(lo, hi)
-        if spans is None:
+        # objects are shells (and a vehicle's underside is never scanned).
+        bottom = self._span(lo[2], hi[2], 2)
+        inner = self.spans(lo, hi, insets=(1, 1, 1))
+        if inner is None or bottom is None:
             return
-        inner = tuple(slice(s.start + 1, s.stop - 1) for s in spans)
-        if all(s.stop > s.start for s in inner):
-            # Only clear the parts that are inside the volume on all sides.
-            self.labels[inner] = EMPTY
+        if open_bottom:
+            inner = (inner[0], inner[1], slice(bottom.start, inner[2].stop))
+        self.labels[inner] = EMPTY
 
     def ellipsoid(self, center, radii, class_id: int, only_empty: bool = False) -> None:
         center = np.asarray(center, dtype=float)
@@ -334,7 +336,7 @@ def make_scene(seed: int, voxel_size: float = 0.2) -> Scene:
     record(ROAD, "road", [((0, road_lo, floor), (x_max, road_hi, g))])
 
     crossing: tuple[float, float] | None = None
-    if rng.random() < 0.35:
+    if rng.random() < 0.45:
         c0 = rng.uniform(14.0, 38.0)
         crossing = (c0, c0 + rng.uniform(7.0, 11.0))
     # Side s = +1 is the left (y > 0), s = -1 the right.
@@ -350,7 +352,7 @@ def make_scene(seed: int, voxel_size: float = 0.2) -> Scene:
             paint.box((px0, lo_y, floor), (px1, hi_y, g), PARKING)
             record(PARKING, "parking", [((px0, lo_y, floor), (px1, hi_y, g))])
             info.update(parking_x0=px0, parking_x1=px1, parking_inner=inner)
-        sw_width = rng.uniform(4.0, 7.5) if rng.random() < 0.92 else 0.0
+        sw_width = rng.uniform(4.5, 8.0) if rng.random() < 0.92 else 0.0
         sw_outer = edge + s * sw_width
         if sw_width > 0:
             lo_y, hi_y = sorted((edge, sw_outer))
@@ -387,7 +389,7 @@ def make_scene(seed: int, voxel_size: float = 0.2) -> Scene:
 
     # ---- buildings: shells behind the terrain strip, running out of the volume sideways
     for s in (1, -1):
-        if rng.random() > 0.62:
+        if rng.random() > 0.75:
             continue
         front = side_info[s]["building_front"]
         x = rng.uniform(-6.0, 6.0)
@@ -399,7 +401,7 @@ def make_scene(seed: int, voxel_size: float = 0.2) -> Scene:
             y_front = front + s * setback
             lo_y, hi_y = sorted((y_front, y_front + s * depth))
             x1 = min(x + length, x_max + 8.0)
-            if rng.random() < 0.75 and layout.is_free(x, x1, lo_y, hi_y, margin=0.0):
+            if rng.random() < 0.85 and layout.is_free(x, x1, lo_y, hi_y, margin=0.0):
                 lo, hi = (x, lo_y, floor), (x1, hi_y, g + height)
                 paint.box(lo, hi, BUILDING, shell=True)
                 layout.add(x, x1, lo_y, hi_y)
@@ -525,24 +527,28 @@ def make_scene(seed: int, voxel_size: float = 0.2) -> Scene:
             for lo, hi in boxes:
                 paint.box(lo, hi, class_id)
             for lo, hi in boxes:
-                paint.clear_interior(lo, hi)
+                paint.clear_interior(lo, hi, open_bottom=lo[2] <= g)
             kind = {CAR: "car", TRUCK: "truck", OTHER_VEHICLE: "van"}[class_id]
             record(class_id, kind, boxes, moving)
             return True
         return False
 
-    for _ in range(int(rng.integers(2, 9))):
+    for _ in range(int(rng.integers(3, 11))):
         place_vehicle(CAR, rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.95), rng.uniform(1.4, 1.65),
                       moving=False)  # fmt: skip
     for _ in range(int(rng.integers(0, 4))):
         place_vehicle(CAR, rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.95), rng.uniform(1.4, 1.65),
                       moving=True)  # fmt: skip
-    if rng.random() < 0.15:
-        place_vehicle(TRUCK, rng.uniform(5.5, 7.5), rng.uniform(2.2, 2.5), rng.uniform(2.6, 3.3),
+    for _ in range(_count(rng, [0.72, 0.24, 0.04])):
+        place_vehicle(TRUCK, rng.uniform(4.5, 6.5), rng.uniform(2.1, 2.5), rng.uniform(2.2, 2.9),
                       moving=rng.random() < 0.5)  # fmt: skip
-    if rng.random() < 0.25:
-        place_vehicle(OTHER_VEHICLE, rng.uniform(4.5, 5.8), rng.uniform(1.9, 2.1),
-                      rng.uniform(2.1, 2.5), moving=rng.random() < 0.5)  # fmt: skip
+    for _ in range(_count(rng, [0.45, 0.4, 0.15])):
+        # Mostly trailers and caravans, sometimes a van or minibus.
+        if rng.random() < 0.8:
+            size = rng.uniform(2.5, 4.0), rng.uniform(1.6, 2.0), rng.uniform(1.3, 2.0)
+        else:
+            size = rng.uniform(4.5, 5.8), rng.uniform(1.9, 2.1), rng.uniform(2.1, 2.5)
+        place_vehicle(OTHER_VEHICLE, *size, moving=rng.random() < 0.5)
 
     # ---- two-wheelers and people: small solid boxes
     def place_small(class_id: int, kind: str, parts, where: str, tries: int = 20) -> bool:
@@ -581,16 +587,16 @@ def make_scene(seed: int, voxel_size: float = 0.2) -> Scene:
         w = rng.uniform(0.45, 0.6)
         where = "crossing" if crossing is not None and rng.random() < 0.3 else "sidewalk"
         place_small(PERSON, "person", [((0, 0, 0), (w, w, rng.uniform(1.55, 1.9)))], where)
-    for _ in range(_count(rng, [0.15, 0.6, 0.25])):
+    for _ in range(_count(rng, [0.1, 0.62, 0.28])):
         rider = rng.uniform(1.65, 1.85)
-        parts = [((0, 0, 0), (1.7, 0.45, 1.0)), ((0.55, 0, 1.0), (1.15, 0.45, rider))]
+        parts = [((0, 0, 0), (1.7, 0.4, 1.0)), ((0.55, 0, 1.0), (1.15, 0.4, rider))]
         place_small(BICYCLIST, "bicyclist", parts, "kerb" if rng.random() < 0.7 else "lane")
     for _ in range(_count(rng, [0.6, 0.33, 0.07])):
         parts = [((0, 0, 0), (2.0, 0.7, 1.0)), ((0.6, 0.05, 1.0), (1.3, 0.65, 1.6))]
         place_small(MOTORCYCLIST, "motorcyclist", parts, "lane" if rng.random() < 0.6 else "kerb")
-    for _ in range(_count(rng, [0.6, 0.3, 0.1])):
-        place_small(BICYCLE, "bicycle", [((0, 0, 0), (1.7, 0.45, 1.0))], "sidewalk")
-    for _ in range(_count(rng, [0.72, 0.24, 0.04])):
+    for _ in range(_count(rng, [0.4, 0.35, 0.15, 0.1])):
+        place_small(BICYCLE, "bicycle", [((0, 0, 0), (1.7, 0.3, 1.0))], "sidewalk")
+    for _ in range(_count(rng, [0.7, 0.25, 0.05])):
         place_small(MOTORCYCLE, "motorcycle", [((0, 0, 0), (1.9, 0.65, 1.1))], "sidewalk")
 
     return Scene(labels, voxel_size, VOLUME_ORIGIN.copy(), shape, objects, seed)
