@@ -24,6 +24,7 @@ from scipy import ndimage
 
 __all__ = [
     "CLASS_NAMES",
+    "CLASS_COLORS",
     "SEMANTIC_KITTI_COUNTS",
     "SEMANTIC_KITTI_FREQUENCIES",
     "VOLUME_ORIGIN",
@@ -71,8 +72,8 @@ PERSON, BICYCLIST, MOTORCYCLIST, ROAD, PARKING, SIDEWALK = 6, 7, 8, 9, 10, 11
 OTHER_GROUND, BUILDING, FENCE, VEGETATION, TRUNK, TERRAIN = 12, 13, 14, 15, 16, 17
 POLE, TRAFFIC_SIGN = 18, 19
 
-# Our own palette (RGB in [0, 1]); similar hues to the usual SemanticKITTI colouring.
-_PALETTE = np.array([
+# RGB in [0, 1] per class, our own palette with hues like the usual SemanticKITTI colouring.
+CLASS_COLORS = np.array([
     [0.00, 0.00, 0.00], [0.39, 0.59, 0.96], [0.39, 0.90, 0.96], [0.12, 0.24, 0.59],
     [0.31, 0.12, 0.71], [0.39, 0.31, 0.98], [1.00, 0.12, 0.12], [1.00, 0.16, 0.78],
     [0.59, 0.12, 0.35], [0.50, 0.45, 0.52], [1.00, 0.59, 1.00], [0.29, 0.00, 0.29],
@@ -912,7 +913,7 @@ def render(scene: Scene, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.nda
     face_shade = np.array([0.82, 0.64, 1.0, 0.9], dtype=np.float32)  # x, y, z face; inside
     texture = 0.85 + 0.3 * _voxel_hash(hit_index[hit], scene.seed)
     shade = face_shade[face[hit]] * texture
-    base = _PALETTE[semantic[hit]] * shade[:, None]
+    base = CLASS_COLORS[semantic[hit]] * shade[:, None]
     fog = (1.0 - np.exp(-depth[hit] / 90.0)).astype(np.float32)[:, None]
     colour[hit] = (1.0 - fog) * base + fog * _SKY_HORIZON
     elevation = np.clip(-directions[:, 1] * 3.0, 0.0, 1.0)[:, None].astype(np.float32)
@@ -933,12 +934,17 @@ def _voxel_hash(flat_index: np.ndarray, seed: int) -> np.ndarray:
     return ((x >> np.uint64(40)).astype(np.float64) / float(1 << 24)).astype(np.float32)
 
 
-def visible_voxels(scene: Scene, camera: Camera, rays_per_voxel: float = 2.0) -> np.ndarray:
+def visible_voxels(scene: Scene, camera: Camera, rays_per_voxel: float = 2.0,
+                   surfaces: bool = True) -> np.ndarray:  # fmt: skip
     """Marks the voxels some camera ray reaches: free space along it and its first hit.
 
     Rays are cast on a pixel lattice fine enough that neighbouring rays are at most
     ``voxel_size / rays_per_voxel`` apart at the far corner of the grid (never coarser than
     one ray per pixel), so the mask does not depend on the image resolution beyond that.
+    Rays are still a finite sample: far away they meet the ground only every few voxels.
+    With ``surfaces`` (default) an occupied voxel also counts as seen when one of its faces
+    looks towards the camera and borders a seen free voxel, as a denser camera would see it;
+    without, only voxels the rays enter count.
 
     Returns
     -------
@@ -962,10 +968,35 @@ def visible_voxels(scene: Scene, camera: Camera, rays_per_voxel: float = 2.0) ->
     vv, uu = np.meshgrid(v, u, indexing="ij")
     seen = np.zeros(scene.labels.size, dtype=bool)
     _cast(scene, camera, camera.rays(uu.ravel(), vv.ravel()), seen=seen)
-    return seen.reshape(scene.grid_shape)
+    seen = seen.reshape(scene.grid_shape)
+    if surfaces:
+        seen |= _facing_surfaces(scene, camera.cam_to_grid[:3, 3], seen)
+    return seen
 
 
-def labels_with_unseen(scene: Scene, camera: Camera, rays_per_voxel: float = 2.0) -> np.ndarray:
+def _facing_surfaces(scene: Scene, eye: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Occupied voxels with a face towards the camera that borders a seen free voxel."""
+    occupied = scene.labels != EMPTY
+    seen_free = seen & ~occupied
+    out = np.zeros_like(occupied)
+    for axis in range(3):
+        n = scene.grid_shape[axis]
+        # Plane coordinate of the face between voxel i and i + 1 along this axis.
+        planes = scene.origin[axis] + np.arange(1, n) * scene.voxel_size
+        shape = [1, 1, 1]
+        shape[axis] = n - 1
+        upper_face_visible = (eye[axis] > planes).reshape(shape)  # camera on the +side
+        lower, upper = [slice(None)] * 3, [slice(None)] * 3
+        lower[axis], upper[axis] = slice(0, n - 1), slice(1, n)
+        lower, upper = tuple(lower), tuple(upper)
+        # Voxel i occupied, i + 1 seen free, camera beyond the face: i's +face is visible.
+        out[lower] |= occupied[lower] & seen_free[upper] & upper_face_visible
+        out[upper] |= occupied[upper] & seen_free[lower] & ~upper_face_visible
+    return out
+
+
+def labels_with_unseen(scene: Scene, camera: Camera, rays_per_voxel: float = 2.0,
+                       surfaces: bool = True) -> np.ndarray:  # fmt: skip
     """The evaluation label volume: the scene's labels with never-seen voxels set to 255.
 
     Examples
@@ -975,7 +1006,7 @@ def labels_with_unseen(scene: Scene, camera: Camera, rays_per_voxel: float = 2.0
     >>> bool((eval_labels == 255).any()), bool((eval_labels[eval_labels != 255] < 20).all())
     (True, True)
     """
-    seen = visible_voxels(scene, camera, rays_per_voxel)
+    seen = visible_voxels(scene, camera, rays_per_voxel, surfaces)
     out = scene.labels.copy()
     out[~seen] = 255
     return out

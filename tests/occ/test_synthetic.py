@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -254,13 +259,30 @@ def test_visible_voxels_equal_union_of_reference_traversals():
     scene = make_scene(7, voxel_size=0.8)
     cam = small_camera()
     # A tiny rays_per_voxel keeps one ray per pixel.
-    seen = visible_voxels(scene, cam, rays_per_voxel=1e-6)
+    seen = visible_voxels(scene, cam, rays_per_voxel=1e-6, surfaces=False)
     expected = np.zeros(scene.grid_shape, dtype=bool)
     for v in range(cam.height):
         for u in range(cam.width):
             for idx, _ in reference_traversal(scene, cam, u, v):
                 expected[idx] = True
     assert np.array_equal(seen, expected)
+    # With surfaces: add occupied voxels whose camera-facing face touches a seen free voxel.
+    with_surfaces = visible_voxels(scene, cam, rays_per_voxel=1e-6)
+    eye = cam.cam_to_grid[:3, 3]
+    for idx in zip(*np.nonzero(scene.labels), strict=True):
+        for axis in range(3):
+            for direction in (-1, 1):
+                nb = list(idx)
+                nb[axis] += direction
+                if not 0 <= nb[axis] < scene.grid_shape[axis]:
+                    continue
+                nb = tuple(nb)
+                face = scene.origin[axis] + (idx[axis] + (direction > 0)) * scene.voxel_size
+                faces_camera = (eye[axis] - face) * direction > 0
+                if scene.labels[nb] == 0 and expected[nb] and faces_camera:
+                    expected[idx] = True
+    assert np.array_equal(with_surfaces, expected)
+    assert with_surfaces.sum() > seen.sum()
 
 
 def test_labels_with_unseen_marks_exactly_the_unseen_voxels():
@@ -272,9 +294,16 @@ def test_labels_with_unseen_marks_exactly_the_unseen_voxels():
     assert np.array_equal(eval_labels[seen], scene.labels[seen])
     # Behind the camera's field of view (the far left/right near corners) nothing is seen.
     assert (eval_labels[0, 0, :] == 255).all() and (eval_labels[0, -1, :] == 255).all()
-    # Every rendered hit voxel is seen.
-    _, depth, semantic = render(scene, cam)
     assert 0.3 < seen.mean() < 0.9
+    # The voxels the image's own rays hit are seen (the visibility rays are a different,
+    # denser lattice, so allow a rare miss at a grazing corner).
+    _, depth, _ = render(scene, cam)
+    v, u = np.nonzero(np.isfinite(depth))
+    rays = cam.rays(u, v) @ cam.cam_to_grid[:3, :3].T
+    inside_hit = rays * (depth[v, u].astype(float) + 1e-3)[:, None]
+    idx = np.floor((inside_hit - scene.origin) / scene.voxel_size).astype(int)
+    idx = np.clip(idx, 0, np.array(scene.grid_shape) - 1)
+    assert seen[tuple(idx.T)].mean() > 0.99
 
 
 def test_free_voxels_clearly_in_front_of_the_rendered_surface_are_seen():
@@ -497,3 +526,30 @@ def test_render_wrong_argument_types_raise():
 def test_bad_rays_per_voxel_raises():
     with pytest.raises(ValueError, match="rays_per_voxel"):
         visible_voxels(make_scene(0, voxel_size=0.8), kitti_camera(8), rays_per_voxel=0.0)
+
+
+# ----------------------------------------------------------------- docs and imports
+
+DOC = Path(__file__).resolve().parents[2] / "docs" / "synthetic_world.md"
+
+
+def test_docs_examples_run(tmp_path):
+    blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
+    assert len(blocks) >= 5
+    script = tmp_path / "examples.py"
+    script.write_text("\n".join(blocks))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=120, cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[0] == "(128, 128, 16) (3, 94, 310) (94, 310)"
+    assert (tmp_path / "synthetic_frame.png").stat().st_size > 10_000
+
+
+def test_import_pulls_in_neither_torch_nor_depth_up():
+    code = (
+        "import sys, hcp.occ.synthetic; "
+        "bad = [m for m in ('torch', 'hcp.depth_up') if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
