@@ -6,6 +6,8 @@ Compares, in the same run and on the same frame:
 * the floor: one ``torch.special.ndtr`` over the N ray-voxel crossings PGC evaluates plus one
   ``index_add_`` of N values into the grid at PGC's own voxel indices (the work no
   implementation of Eq. 1 can avoid),
+* the same floor with ``torch.erfc`` in place of ``ndtr`` (PGC evaluates Φ through ``erfc``,
+  which is vectorized on CPU; ``ndtr`` is not and is several times slower),
 * ``binary_voxel_grid`` (the VoxFormer-style baseline).
 
 Run ``python benchmarks/bench_pgc.py`` (add ``--quick`` for a 1/4-size frame).
@@ -60,28 +62,34 @@ def synthetic_frame(
     camera_height = 1.65
     below = rows - cy
     ground = torch.where(below > 0, camera_height * fy / below.clamp_min(1e-9), math.inf)
-    facade = 12.0 + 30.0 * (0.5 + 0.5 * torch.sin(columns / 97.0 + 0.3 * torch.cos(columns / 23.0)))
+    wave = torch.sin(columns / 97.0 + 0.3 * torch.cos(columns / 23.0))
+    facade = 12.0 + 30.0 * (0.5 + 0.5 * wave)
     lateral = (columns - cx).abs() / fx  # facades come closer towards the image sides
     facade = facade / (1.0 + 1.5 * lateral)
     depth = torch.minimum(ground, facade.expand(height, width))
     depth = depth + 0.3 * torch.rand(height, width, generator=generator, dtype=torch.float64)
     depth = depth.clamp(2.0, 50.0)
     spread = 0.05 + (2.0 - 0.05) * (depth - 2.0) / 48.0
-    spread = spread * (0.75 + 0.5 * torch.rand(height, width, generator=generator, dtype=torch.float64))
+    jitter = torch.rand(height, width, generator=generator, dtype=torch.float64)
+    spread = spread * (0.75 + 0.5 * jitter)
     return depth.float(), spread.clamp(0.05, 2.0).float()
 
 
-def median_seconds(function: Callable[[], object], repeats: int, sync: Callable[[], None]) -> float:
-    """Median wall time of ``repeats`` calls after one warm-up call."""
-    function()
-    sync()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def interleaved_medians(
+    functions: dict[str, Callable[[], object]], repeats: int, sync: Callable[[], None]
+) -> dict[str, float]:
+    """Median wall time of each function; calls alternate so load changes hit all alike."""
+    times: dict[str, list[float]] = {name: [] for name in functions}
+    for function in functions.values():  # warm-up
         function()
-        sync()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    sync()
+    for _ in range(repeats):
+        for name, function in functions.items():
+            start = time.perf_counter()
+            function()
+            sync()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) for name, values in times.items()}
 
 
 def run(device: torch.device, quick: bool, repeats: int) -> dict[str, float]:
@@ -99,21 +107,28 @@ def run(device: torch.device, quick: bool, repeats: int) -> dict[str, float]:
 
     crossings = ray_voxel_crossings(mean, sigma, *arguments)
     n_crossings = crossings.voxel.numel()
-    # Standardized segment ends, the values PGC itself feeds to ndtr.
+    # The floor works on PGC's own voxel indices and standardized segment ends.
     ray = crossings.ray
     values = (crossings.z_end - mean.reshape(-1)[ray]) / sigma.reshape(-1)[ray]
     index = crossings.voxel
     grid = torch.zeros(math.prod(GRID_SHAPE), dtype=mean.dtype, device=device)
 
-    def floor() -> None:
-        torch.special.ndtr(values)
-        grid.index_add_(0, index, values)
+    def floor_ndtr() -> None:
+        grid.index_add_(0, index, torch.special.ndtr(values))
 
-    timings = {
-        "pgc": median_seconds(lambda: probabilistic_voxel_grid(mean, sigma, *arguments), repeats, sync),
-        "floor": median_seconds(floor, repeats, sync),
-        "binary": median_seconds(lambda: binary_voxel_grid(mean, *arguments), repeats, sync),
-    }
+    def floor_erfc() -> None:
+        grid.index_add_(0, index, torch.erfc(values), alpha=0.5)
+
+    timings = interleaved_medians(
+        {
+            "pgc": lambda: probabilistic_voxel_grid(mean, sigma, *arguments),
+            "floor": floor_ndtr,
+            "floor_erfc": floor_erfc,
+            "binary": lambda: binary_voxel_grid(mean, *arguments),
+        },
+        repeats,
+        sync,
+    )
     result = probabilistic_voxel_grid(mean, sigma, *arguments)
     timings.update(
         pixels=height * width,
@@ -137,7 +152,8 @@ def main() -> None:
         devices.append(torch.device("cuda"))
     header = (
         f"{'device':<7}{'pixels':>9}{'crossings N':>13}{'PGC ms':>9}{'floor ms':>10}"
-        f"{'PGC/floor':>11}{'binary ms':>11}{'PGC/binary':>12}"
+        f"{'PGC/floor':>11}{'erfc floor ms':>15}{'PGC/erfc':>10}{'binary ms':>11}"
+        f"{'PGC/binary':>12}"
     )
     print(f"grid {GRID_SHAPE} at {VOXEL_SIZE} m, {args.threads} CPU thread(s), "
           f"median of {args.repeats}")
@@ -147,6 +163,7 @@ def main() -> None:
         print(
             f"{device.type:<7}{int(t['pixels']):>9}{int(t['crossings']):>13}"
             f"{1e3 * t['pgc']:>9.1f}{1e3 * t['floor']:>10.1f}{t['pgc'] / t['floor']:>11.2f}"
+            f"{1e3 * t['floor_erfc']:>15.1f}{t['pgc'] / t['floor_erfc']:>10.2f}"
             f"{1e3 * t['binary']:>11.1f}{t['pgc'] / t['binary']:>12.1f}"
         )
     print(f"voxels with M_p > 0: {int(t['nonzero'])}, with M_p > 0.5: {int(t['occupied'])}")

@@ -17,8 +17,9 @@ class DepthStdHead(nn.Module):
     """Small convolutional head mapping a feature map to a positive per-pixel σ̂.
 
     ``num_layers`` convolutions (``kernel_size``, same padding) with ReLU between them; the
-    last one has one output channel ``x`` and ``σ̂ = softplus(x) + min_sigma``. The last bias
-    starts where ``σ̂ = initial_sigma``.
+    last one has one output channel ``x`` and ``σ̂ = softplus(x) + min_sigma``. The last layer
+    starts with zero weights and the bias for which ``σ̂ = initial_sigma`` everywhere, so
+    training starts from a flat, moderately wide guess instead of a random map.
 
     Parameters
     ----------
@@ -33,15 +34,15 @@ class DepthStdHead(nn.Module):
     min_sigma : float
         Floor added to the softplus, keeps ``log σ̂`` in the loss bounded.
     initial_sigma : float
-        σ̂ of the untrained head on a zero input (must exceed ``min_sigma``).
+        σ̂ of the untrained head (must exceed ``min_sigma``).
 
     Examples
     --------
     >>> import torch
     >>> head = DepthStdHead(in_channels=4, min_sigma=0.01)
-    >>> sigma = head(torch.zeros(2, 4, 8, 16))
-    >>> tuple(sigma.shape), bool((sigma > 0.01).all())
-    ((2, 8, 16), True)
+    >>> sigma = head(torch.rand(2, 4, 8, 16))
+    >>> tuple(sigma.shape), round(float(sigma.detach().max()), 4)
+    ((2, 8, 16), 1.0)
     """
 
     def __init__(
@@ -82,6 +83,7 @@ class DepthStdHead(nn.Module):
             channels = hidden_channels
         last = nn.Conv2d(channels, 1, kernel_size, padding=kernel_size // 2)
         with torch.no_grad():
+            last.weight.zero_()
             excess = initial_sigma - min_sigma
             last.bias.fill_(excess + math.log(-math.expm1(-excess)))  # softplus⁻¹(excess)
         layers.append(last)
