@@ -143,15 +143,19 @@ class _Pass:
 
 @dataclass
 class _Plan:
-    """Traversal of a group of frames: the usable rays, their first segments and three passes."""
+    """Traversal of a chunk of one frame's pixels: first segments and the three passes.
 
-    rays: Tensor  # flat pixel indices (into B*H*W) of the rays that deposit mass
+    Every pixel of the chunk is a ray; an unusable pixel (bad mean or sigma) or a window that
+    misses the grid gets the empty window ``z_0 = z_1 = 0``: one segment of zero mass.
+    """
+
+    offset: int  # flat index (into B*H*W) of the chunk's first pixel
     erfc_scale: Tensor  # Φ((z - d) / σ) = erfc(z * erfc_scale + erfc_offset) / 2
     erfc_offset: Tensor
     first_index: Tensor  # flat voxel index of the segment that starts at z_0 (index dtype)
     first_start: Tensor  # z_0
     first_end: Tensor
-    start_is_free: Tensor  # z_0 is d - k sigma
+    start_is_free: Tensor  # z_0 is d - k sigma (moves with d and sigma)
     first_end_is_free: Tensor
     passes: list[_Pass]
 
@@ -169,15 +173,15 @@ def _plan(
     """Set up the arithmetic traversal of some image rows of a frame (flat mean and sigma)."""
     dtype, device = mean.dtype, mean.device
     usable = torch.isfinite(mean) & (mean > 0) & torch.isfinite(sigma) & (sigma > 0)
-    pixels = torch.nonzero(usable).squeeze(1)
-    depth, spread = mean.index_select(0, pixels), sigma.index_select(0, pixels)
-    start, all_slope = _pixel_lines(camera, frame, rows)
-    slope = all_slope.index_select(1, pixels)  # (3, R); start is (3, 1)
+    # Placeholders keep unusable pixels' arithmetic finite; their window is emptied below.
+    depth = torch.where(usable, mean, 1.0)
+    spread = torch.where(usable, sigma, 1.0)
+    start, slope = _pixel_lines(camera, frame, rows)  # (3, 1), (3, R)
 
     # Window: [d - k sigma, d + k sigma] ∩ {z >= 0} ∩ the grid box.
     cells = torch.tensor(camera.grid_shape, dtype=dtype, device=device)[:, None]
+    inverse_slope = (slope + 0.0).reciprocal_()  # +0.0 turns -0 into +0: 1 / b = +inf
     flat = slope == 0
-    inverse_slope = torch.where(flat, math.inf, slope.reciprocal())
     at_low = -start * inverse_slope
     at_high = (cells - start) * inverse_slope
     inside = (start >= 0) & (start < cells)
@@ -188,27 +192,20 @@ def _plan(
     window_high = depth + truncate * spread
     z_start = torch.maximum(window_low.clamp_min(0), enter)
     z_end = torch.minimum(window_high, leave)
-    crossed = z_start < z_end
-    if not bool(crossed.all()):
-        keep = torch.nonzero(crossed).squeeze(1)
-        pixels, depth, spread, z_start, z_end, enter, leave, window_low, window_high = (
-            x.index_select(0, keep)
-            for x in (pixels, depth, spread, z_start, z_end, enter, leave, window_low, window_high)
-        )
-        slope, inverse_slope = slope.index_select(1, keep), inverse_slope.index_select(1, keep)
-    start_is_free = window_low >= enter.clamp_min(0)
-    end_is_free = window_high <= leave
+    crossed = usable & (z_start < z_end)
+    z_start = torch.where(crossed, z_start, 0.0)
+    z_end = torch.where(crossed, z_end, 0.0)
+    start_is_free = crossed & (window_low >= enter.clamp_min(0))
+    end_is_free = crossed & (window_high <= leave)
 
     # Voxels at both window ends, and the arithmetic progressions of plane crossings.
     top = cells - 1
     first_voxel = torch.minimum(torch.addcmul(start, slope, z_start).floor_().clamp_min_(0), top)
     last_voxel = torch.minimum(torch.addcmul(start, slope, z_end).floor_().clamp_min_(0), top)
-    crossings = (last_voxel - first_voxel).abs_().to(torch.int64)
+    crossings = (last_voxel - first_voxel).abs_()
     upward = slope >= 0
-    plane_shift = upward.to(dtype) - start
-    first_crossing = (first_voxel + plane_shift) * inverse_slope
-    spacing = inverse_slope.abs()
-    direction = torch.where(upward, 1.0, -1.0).to(index_dtype)
+    first_crossing = (first_voxel + upward.to(dtype) - start) * inverse_slope
+    direction = upward.to(index_dtype).mul_(2).sub_(1)
 
     frame_base = frame * camera.n_cells
     strides = torch.tensor(camera.strides, dtype=index_dtype, device=device)[:, None]
@@ -225,7 +222,7 @@ def _plan(
     # A stable ascending sort of small integers is a fast radix sort; it keeps rays of equal
     # crossing counts in raster order, so the gathers below read memory nearly in sequence.
     key_dtype = torch.int16 if max(camera.grid_shape) < 2**15 else torch.int32
-    sort_keys = crossings.neg().to(key_dtype)
+    sort_keys = crossings.neg_().to(key_dtype)
     passes = []
     for axis in range(3):
         keys, order = torch.sort(sort_keys[axis], stable=True)
@@ -238,27 +235,30 @@ def _plan(
         def pick(values: Tensor, order: Tensor = order) -> Tensor:
             return values.index_select(0, order)
 
-        axis_step = direction[axis] * camera.strides[axis]
-        others = [
-            _OtherAxis(
-                start=start[k, 0],
-                slope=pick(slope[k]),
-                plane_shift=pick(plane_shift[k]),
-                inverse_slope=pick(inverse_slope[k]),
-                stride=camera.strides[k],
-                top=camera.grid_shape[k] - 1,
+        others = []
+        for k in range(3):
+            if k == axis:
+                continue
+            other_slope = pick(slope[k])
+            others.append(
+                _OtherAxis(
+                    start=start[k, 0],
+                    slope=other_slope,
+                    plane_shift=(other_slope >= 0).to(dtype).sub_(start[k, 0]),
+                    inverse_slope=(other_slope + 0.0).reciprocal_(),
+                    stride=camera.strides[k],
+                    top=camera.grid_shape[k] - 1,
+                )
             )
-            for k in range(3)
-            if k != axis
-        ]
+        index_step = pick(direction[axis]).mul_(camera.strides[axis])
         passes.append(
             _Pass(
                 rows=order,
                 active=active,
                 first=pick(first_crossing[axis]),
-                spacing=pick(spacing[axis]),
-                base_index=pick(frame_base + voxel_offset[axis] + axis_step),
-                index_step=pick(axis_step),
+                spacing=pick(inverse_slope[axis]).abs_(),
+                base_index=pick(voxel_offset[axis]).add_(index_step).add_(frame_base),
+                index_step=index_step,
                 others=others,
                 window_end=pick(z_end),
                 erfc_scale=pick(erfc_scale),
@@ -267,7 +267,7 @@ def _plan(
             )
         )
     return _Plan(
-        rays=pixels + (frame * camera.height * camera.width + rows.start * camera.width),
+        offset=(frame * camera.height + rows.start) * camera.width,
         erfc_scale=erfc_scale,
         erfc_offset=erfc_offset,
         first_index=first_index,
@@ -279,31 +279,79 @@ def _plan(
     )
 
 
-def _column(
-    step: _Pass, j: int, m: int, for_gradient: bool = False
-) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
-    """Segments that start at the ``j``-th crossing of the pass' axis, for its first ``m`` rays.
+#: Rays per block in the forward pass: a block's traversal state stays in the L2 cache.
+_BLOCK = 1 << 16
 
+
+def _long_index_dtype(n_indices: int) -> torch.dtype:
+    return torch.int32 if n_indices < 2**31 else torch.int64
+
+
+@dataclass
+class _Workspace:
+    """Buffers reused by every column of a plan (fresh allocations would page-fault each time)."""
+
+    z: Tensor
+    end: Tensor
+    voxel: Tensor
+    index: Tensor  # index dtype
+    index_long: Tensor
+
+    @staticmethod
+    def new(like: Tensor, size: int, index_dtype: torch.dtype, long_dtype: torch.dtype
+            ) -> _Workspace:
+        return _Workspace(
+            z=like.new_empty(size),
+            end=like.new_empty(size),
+            voxel=like.new_empty(size),
+            index=like.new_empty(size, dtype=index_dtype),
+            index_long=like.new_empty(size, dtype=long_dtype),
+        )
+
+
+def _blocks(step: _Pass, block: int) -> Iterator[tuple[int, slice]]:
+    """``(j, rays)`` for every column ``j``, one block of (sorted) rays after the other."""
+    for low in range(0, step.active[0], block):
+        for j, m in enumerate(step.active):
+            if m <= low:
+                break
+            yield j, slice(low, min(m, low + block))
+
+
+def _column(
+    step: _Pass, j: int, rays: slice, for_gradient: bool = False,
+    work: _Workspace | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    """Segments that start at the ``j``-th crossing of the pass' axis, for some of its rays.
+
+    ``rays`` is a slice of the pass' sorted rays, all of which have a ``j``-th crossing.
     Returns the flat voxel index, the start and end depth of each segment, and (only
     ``for_gradient``) whether the end is the window end ``z_1``. Without ``for_gradient`` an
     end can fall a rounding error before its start; the mass is then clamped to 0 instead.
+    With ``work`` the results are views into its buffers, valid until the next call.
     """
-    z = torch.add(step.first[:m], step.spacing[:m], alpha=j)
-    end = z + step.spacing[:m]
-    index = torch.add(step.base_index[:m], step.index_step[:m], alpha=j)
+    n = rays.stop - rays.start
+    if work is None:
+        work = _Workspace.new(step.first, n, step.base_index.dtype, torch.int64)
+    z = torch.add(step.first[rays], step.spacing[rays], alpha=j, out=work.z[:n])
+    end = torch.add(z, step.spacing[rays], out=work.end[:n])
+    index = torch.add(step.base_index[rays], step.index_step[rays], alpha=j, out=work.index[:n])
+    voxel = work.voxel[:n]
     for other in step.others:
-        voxel = torch.addcmul(other.start, other.slope[:m], z).floor_().clamp_(0, other.top)
+        torch.addcmul(other.start, other.slope[rays], z, out=voxel).floor_().clamp_(0, other.top)
         index.add_(voxel, alpha=other.stride)
-        next_crossing = voxel.add_(other.plane_shift[:m]).mul_(other.inverse_slope[:m])
+        next_crossing = voxel.add_(other.plane_shift[rays]).mul_(other.inverse_slope[rays])
         torch.minimum(end, next_crossing, out=end)
-    window_end = step.window_end[:m]
+    window_end = step.window_end[rays]
     at_window_end = None
     if for_gradient:
         at_window_end = end >= window_end
     torch.minimum(end, window_end, out=end)
     if for_gradient:
         torch.maximum(end, z, out=end)
-    return index.to(torch.int64), z, end, at_window_end
+    index_long = work.index_long[:n]
+    index_long.copy_(index)
+    return index_long, z, end, at_window_end
 
 
 def _twice_mass(start: Tensor, end: Tensor, scale: Tensor, offset: Tensor) -> Tensor:
@@ -335,14 +383,20 @@ def _deposit(
 ) -> Tensor:
     """Unclamped sum of Eq. 1 over all rays, flat ``(batch * X * Y * Z,)``."""
     grid = torch.zeros(batch * camera.n_cells, dtype=mean.dtype, device=mean.device)
+    index_dtype = _index_dtype(mean.dtype, batch * camera.n_cells)
+    long_dtype = _long_index_dtype(batch * camera.n_cells)
+    work = _Workspace.new(mean, _BLOCK, index_dtype, long_dtype)
     for plan in _plans(camera, mean, sigma, truncate, ray_chunk, batch):
         mass = _twice_mass(plan.first_start, plan.first_end, plan.erfc_scale, plan.erfc_offset)
-        grid.index_add_(0, plan.first_index.to(torch.int64), mass, alpha=0.5)
+        grid.index_add_(0, plan.first_index.to(long_dtype), mass, alpha=0.5)
         for step in plan.passes:
-            for j, m in enumerate(step.active):
-                index, z, end, _ = _column(step, j, m)
-                mass = _twice_mass(z, end, step.erfc_scale[:m], step.erfc_offset[:m])
-                grid.index_add_(0, index, mass, alpha=0.5)
+            for j, rays in _blocks(step, _BLOCK):
+                index, z, end, _ = _column(step, j, rays, work=work)
+                scale, offset = step.erfc_scale[rays], step.erfc_offset[rays]
+                # 2 Φ(t_end) - 2 Φ(t_start), in place: z and end are not needed afterwards
+                mass = torch.addcmul(offset, end, scale, out=end).erfc_()
+                mass -= torch.addcmul(offset, z, scale, out=z).erfc_()
+                grid.index_add_(0, index, mass.clamp_min_(0), alpha=0.5)
     return grid
 
 
@@ -387,7 +441,7 @@ def _deposit_backward(
             pass_mean = torch.zeros_like(step.erfc_scale)
             pass_sigma = torch.zeros_like(step.erfc_scale)
             for j, m in enumerate(step.active):
-                index, z, end, at_window_end = _column(step, j, m, for_gradient=True)
+                index, z, end, at_window_end = _column(step, j, slice(0, m), for_gradient=True)
                 assert at_window_end is not None
                 d_mean, d_sigma = _mass_partials(
                     z, end, step.erfc_scale[:m], step.erfc_offset[:m], None,
@@ -398,8 +452,9 @@ def _deposit_backward(
                 pass_sigma[:m] += weight * d_sigma
             ray_mean.index_add_(0, step.rows, pass_mean)
             ray_sigma.index_add_(0, step.rows, pass_sigma)
-        grad_mean.index_add_(0, plan.rays, ray_mean)
-        grad_sigma.index_add_(0, plan.rays, ray_sigma)
+        rays = slice(plan.offset, plan.offset + ray_mean.numel())
+        grad_mean[rays] += ray_mean
+        grad_sigma[rays] += ray_sigma
     return grad_mean, grad_sigma
 
 
@@ -571,12 +626,14 @@ def ray_voxel_crossings(
     parts: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor]] = []
     for plan in _plans(camera, flat_mean, flat_sigma, k, DEFAULT_RAY_CHUNK, batch):
         mass = _twice_mass(plan.first_start, plan.first_end, plan.erfc_scale, plan.erfc_offset)
-        parts.append((plan.first_index.to(torch.int64), plan.rays, plan.first_start,
-                      plan.first_end, mass * 0.5))
+        all_rays = torch.arange(plan.offset, plan.offset + mass.numel(), device=mass.device)
+        real = torch.nonzero(plan.first_end > plan.first_start).squeeze(1)  # not empty windows
+        parts.append((plan.first_index.to(torch.int64)[real], all_rays[real],
+                      plan.first_start[real], plan.first_end[real], mass[real] * 0.5))
         for step in plan.passes:
-            rays = plan.rays[step.rows]
+            rays = all_rays[step.rows]
             for j, m in enumerate(step.active):
-                index, z, end, _ = _column(step, j, m)
+                index, z, end, _ = _column(step, j, slice(0, m))
                 mass = _twice_mass(z, end, step.erfc_scale[:m], step.erfc_offset[:m])
                 parts.append((index, rays[:m], z, end, mass * 0.5))
     voxel, ray, z_start, z_end, mass = (torch.cat(column) for column in zip(*parts, strict=True))
