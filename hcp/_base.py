@@ -9,7 +9,13 @@ import numpy as np
 from sklearn.base import BaseEstimator
 from sklearn.exceptions import NotFittedError
 
-from hcp._validation import check_labels, check_n_classes, check_probabilities
+from hcp._validation import (
+    as_probability_array,
+    check_labels,
+    check_n_classes,
+    check_probability_values,
+    validated_blocks,
+)
 from hcp.calibration import run_stages
 
 FORMAT_VERSION = 1
@@ -50,18 +56,21 @@ class ConformalClassifierMixin(BaseEstimator):
     """Base of the conformal classifiers: validation, label mapping, ``predict``, persistence.
 
     Subclasses define ``_stages(n_classes)`` (their calibration, see :mod:`hcp.calibration`),
-    ``_sets_from_probabilities(P)`` and ``_fitted_attributes``.
+    ``_set_builder(dtype)`` (returns a function from a block of probability rows to its sets)
+    and ``_fitted_attributes``.
     """
 
     _fitted_attributes: tuple[str, ...] = ()
 
     # -- probabilities and labels --------------------------------------------------------
-    def _probabilities(self, X: Any) -> np.ndarray:
+    def _probabilities(self, X: Any) -> tuple[np.ndarray, str]:
+        """Probability array (values not yet checked) and its name for error messages."""
         if self.estimator is None:
-            return check_probabilities(X, "X")
+            return as_probability_array(X, "X"), "X"
         if not hasattr(self.estimator, "predict_proba"):
             raise TypeError("estimator: must have a predict_proba method (or pass None)")
-        return check_probabilities(self.estimator.predict_proba(X), "estimator.predict_proba(X)")
+        name = "estimator.predict_proba(X)"
+        return as_probability_array(self.estimator.predict_proba(X), name), name
 
     def _label_indices(self, y: Any, n_classes: int, n_rows: int) -> np.ndarray:
         if self.estimator is None:
@@ -86,11 +95,21 @@ class ConformalClassifierMixin(BaseEstimator):
                 f"This {type(self).__name__} instance is not fitted yet; call fit(X, y) first."
             )
 
-    def _fitted_probabilities(self, X: Any) -> np.ndarray:
+    def _fitted_probabilities(self, X: Any) -> tuple[np.ndarray, str]:
         self._check_fitted()
-        probabilities = self._probabilities(X)
-        check_n_classes(probabilities, self.n_classes_)
-        return probabilities
+        probabilities, name = self._probabilities(X)
+        check_n_classes(probabilities, self.n_classes_, name)
+        return probabilities, name
+
+    def _map_blocks(self, X: Any, builder_name: str, width: int | None) -> np.ndarray:
+        """Apply a per-block function (built once per call) to validated row blocks."""
+        probabilities, name = self._fitted_probabilities(X)
+        build = getattr(self, builder_name)(probabilities.dtype)
+        shape = (probabilities.shape[0],) if width is None else (probabilities.shape[0], width)
+        out = np.empty(shape, dtype=bool)
+        for rows, block in validated_blocks(probabilities, name):
+            out[rows] = build(block)
+        return out
 
     # -- fit / predict ---------------------------------------------------------------------
     def _start_fit(self, n_classes: int) -> None:
@@ -112,20 +131,23 @@ class ConformalClassifierMixin(BaseEstimator):
         -------
         self
         """
-        probabilities = self._probabilities(X)
+        probabilities, name = self._probabilities(X)
         labels = self._label_indices(y, probabilities.shape[1], probabilities.shape[0])
         self._start_fit(probabilities.shape[1])
         self.n_calibration_ = int(labels.shape[0])
-        run_stages(self._stages(probabilities.shape[1]), probabilities, labels)
+        run_stages(self._stages(probabilities.shape[1]), probabilities, labels, name)
         return self
 
     def predict_set(self, X: Any) -> np.ndarray:
         """Prediction sets as a ``(n, K)`` boolean array (column j = ``classes_[j]``)."""
-        return self._sets_from_probabilities(self._fitted_probabilities(X))
+        self._check_fitted()
+        return self._map_blocks(X, "_set_builder", self.n_classes_)
 
     def predict(self, X: Any) -> np.ndarray:
         """The base model's point prediction (argmax), in ``classes_`` values."""
-        return self.classes_[np.argmax(self._fitted_probabilities(X), axis=1)]
+        probabilities, name = self._fitted_probabilities(X)
+        check_probability_values(probabilities, name)
+        return self.classes_[np.argmax(probabilities, axis=1)]
 
     # -- persistence -------------------------------------------------------------------------
     def to_json(self) -> str:

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from hcp._sets import lac_sets
+from hcp._sets import lac_floors
 from hcp.scores import LABEL_SCORES
 
 
@@ -35,11 +35,11 @@ def true_label_scores(score: str, params: dict, probabilities: np.ndarray, label
     return LABEL_SCORES[score](probabilities, labels, **params)
 
 
-def sets_from_thresholds(
-    score: str, params: dict, probabilities: np.ndarray, thresholds: np.ndarray | float
-) -> np.ndarray:
-    """``{y : score(x, y) <= threshold_y}`` as a ``(n, K)`` bool array."""
-    if score == "lac":  # one comparison pass in the input dtype, same sets as float64
-        return lac_sets(probabilities, thresholds)
-    matrix = LABEL_SCORES[score](probabilities, **params)
-    return matrix <= np.asarray(thresholds, dtype=np.float64)
+def set_builder(score: str, params: dict, thresholds: np.ndarray | float, dtype: np.dtype):
+    """Function from probability rows of ``dtype`` to ``{y : score(x, y) <= threshold_y}``."""
+    if score == "lac":  # one comparison in the input dtype, the same sets as in float64
+        floors = lac_floors(np.asarray(thresholds), dtype)
+        floors = floors[0] if floors.shape[0] == 1 else floors[None, :]
+        return lambda block: block >= floors
+    limits = np.asarray(thresholds, dtype=np.float64)
+    return lambda block: LABEL_SCORES[score](block, **params) <= limits

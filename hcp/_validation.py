@@ -18,19 +18,22 @@ def _first_index(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask)[0])
 
 
-def check_probabilities(probabilities: Any, name: str = "probabilities") -> np.ndarray:
-    """Validate a ``(n, K)`` array of probability rows and return it without copying.
+def _row_sums(array: np.ndarray) -> np.ndarray:
+    """Row sums in one pass; NaN/inf anywhere in a row make its sum non-finite.
 
-    float16/32/64 are kept as given (scores are computed in float64 later); other real dtypes
-    are converted to float64. Torch tensors are accepted through ``__array__``.
+    float32/float64 use a BLAS matrix-vector product with a ones vector (several times faster
+    than ``sum(axis=1)`` on short rows); its rounding error (~K·eps) is far below the tolerance.
+    """
+    if array.dtype == np.float16:
+        return array.sum(axis=1, dtype=np.float32)
+    return array @ np.ones(array.shape[1], dtype=array.dtype)
 
-    Raises
-    ------
-    TypeError
-        If the input is not numeric.
-    ValueError
-        Wrong dimensionality, fewer than 2 classes, NaN/inf, negative entries, or a row whose
-        sum is off 1 by more than the dtype's tolerance (:data:`SUM_TOLERANCE`).
+
+def as_probability_array(probabilities: Any, name: str = "probabilities") -> np.ndarray:
+    """Convert to a ``(n, K)`` float array (no copy for float16/32/64) and check its shape.
+
+    The values are checked by :func:`check_probability_values`; :func:`check_probabilities`
+    does both.
     """
     if hasattr(probabilities, "detach"):  # torch tensor: no torch import needed
         probabilities = probabilities.detach().cpu().numpy()
@@ -45,30 +48,73 @@ def check_probabilities(probabilities: Any, name: str = "probabilities") -> np.n
         raise ValueError(f"{name}: expected a 2-D array (n, K), got shape {array.shape}")
     if array.shape[1] < 2:
         raise ValueError(f"{name}: expected at least 2 classes, got shape {array.shape}")
-    if array.shape[0] == 0:
-        return array
-    # One float64 row-sum pass detects NaN/inf too (they make the sum non-finite).
-    row_sums = array.sum(axis=1, dtype=np.float64)
+    return array
+
+
+def check_probability_values(block: np.ndarray, name: str = "probabilities", offset: int = 0):
+    """Check rows for NaN/inf, negative entries and sums off 1; ``offset`` shifts the row
+    numbers in error messages (for blocks of a larger array)."""
+    if block.shape[0] == 0:
+        return
+    row_sums = _row_sums(block)
     bad = ~np.isfinite(row_sums)
     if bad.any():
         row = _first_index(bad)
-        col = _first_index(~np.isfinite(array[row]))
+        col = _first_index(~np.isfinite(block[row]))
         raise ValueError(
-            f"{name}: non-finite value {array[row, col]} at row {row}, column {col}"
+            f"{name}: non-finite value {block[row, col]} at row {row + offset}, column {col}"
         )
-    if array.min() < 0:
-        row, col = np.unravel_index(int(np.argmin(array)), array.shape)
+    if block.min() < 0:
+        row, col = np.unravel_index(int(np.argmin(block)), block.shape)
         raise ValueError(
-            f"{name}: negative probability {array[row, col]} at row {row}, column {col}"
+            f"{name}: negative probability {block[row, col]} at row {row + offset}, "
+            f"column {col}"
         )
-    tol = SUM_TOLERANCE[array.dtype]
+    tol = SUM_TOLERANCE[block.dtype]
     off = np.abs(row_sums - 1.0) > tol
     if off.any():
         row = _first_index(off)
         raise ValueError(
-            f"{name}: row {row} sums to {row_sums[row]:.6g}, expected 1 ± {tol:g}"
+            f"{name}: row {row + offset} sums to {row_sums[row]:.6g}, expected 1 ± {tol:g}"
         )
+
+
+def check_probabilities(probabilities: Any, name: str = "probabilities") -> np.ndarray:
+    """Validate a ``(n, K)`` array of probability rows and return it without copying.
+
+    float16/32/64 are kept as given (scores are computed in float64 later); other real dtypes
+    are converted to float64. Torch tensors are accepted.
+
+    Raises
+    ------
+    TypeError
+        If the input is not numeric.
+    ValueError
+        Wrong dimensionality, fewer than 2 classes, NaN/inf, negative entries, or a row whose
+        sum is off 1 by more than the dtype's tolerance (:data:`SUM_TOLERANCE`).
+    """
+    array = as_probability_array(probabilities, name)
+    check_probability_values(array, name)
     return array
+
+
+#: Rows per block when validating and processing in one pass (~1.3 MB of float32 x 20: the
+#: block is still in cache when it is scored right after being checked).
+BLOCK_ROWS = 16384
+
+
+def validated_blocks(
+    array: np.ndarray, name: str = "probabilities", block_rows: int = BLOCK_ROWS,
+    check: bool = True,
+):
+    """Yield ``(rows, block)`` slices of a probability array, each checked just before use
+    (``check=False`` for an array already checked)."""
+    for start in range(0, array.shape[0], block_rows):
+        rows = slice(start, min(start + block_rows, array.shape[0]))
+        block = array[rows]
+        if check:
+            check_probability_values(block, name, offset=start)
+        yield rows, block
 
 
 def check_labels(

@@ -17,6 +17,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from hcp._validation import validated_blocks
 from hcp.quantile import kth_smallest_by_group
 
 __all__ = ["CalibrationStage", "run_stages"]
@@ -63,10 +64,35 @@ def group_counts(groups: np.ndarray | None, n_rows: int, n_groups: int) -> np.nd
     return np.bincount(used, minlength=n_groups)[:n_groups].astype(np.int64)
 
 
-def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray) -> None:
-    """Run an estimator's calibration stages on rows held in memory."""
-    for stage in stages:
-        scores, groups, tally = stage.score_rows(probabilities, labels)
+def _concatenate(parts: list, n_groups: int, tally_size: int):
+    if not parts:
+        return np.empty(0), None, (np.zeros(tally_size, dtype=np.int64) if tally_size else None)
+    scores = np.concatenate([part[0] for part in parts])
+    if all(part[1] is None for part in parts):
+        groups = None
+    else:
+        groups = np.concatenate(
+            [np.zeros(p[0].shape[0], dtype=np.int64) if p[1] is None else p[1] for p in parts]
+        )
+    tallies = [part[2] for part in parts if part[2] is not None]
+    tally = np.sum(tallies, axis=0) if tallies else None
+    return scores, groups, tally
+
+
+def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray, name: str = "X") -> None:
+    """Run an estimator's calibration stages on rows held in memory.
+
+    Rows are scored in cache-sized blocks; during the first stage each block's values are
+    validated just before it is scored, so checking costs no extra pass over memory.
+    """
+    for index, stage in enumerate(stages):
+        blocks = (
+            validated_blocks(probabilities, name)
+            if index == 0
+            else validated_blocks(probabilities, name, check=False)
+        )
+        parts = [stage.score_rows(block, labels[rows]) for rows, block in blocks]
+        scores, groups, tally = _concatenate(parts, stage.n_groups, stage.tally_size)
         counts = group_counts(groups, scores.shape[0], stage.n_groups)
         ranks = stage.ranks(counts, tally)
         thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups)

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from hcp._base import ConformalClassifierMixin
-from hcp._label_scores import check_score, sets_from_thresholds, true_label_scores
+from hcp._label_scores import check_score, set_builder, true_label_scores
 from hcp._validation import check_class_alpha
 from hcp.calibration import CalibrationStage
 from hcp.quantile import conformal_ranks
@@ -93,6 +93,6 @@ class ClassConditionalConformalClassifier(ConformalClassifierMixin):
         self.alpha_ = check_class_alpha(self.alpha, n_classes)
         return [_PerClassStage(self, params, self.alpha_)]
 
-    def _sets_from_probabilities(self, probabilities: np.ndarray) -> np.ndarray:
+    def _set_builder(self, dtype: np.dtype):
         params = check_score(self.score, self.score_params)
-        return sets_from_thresholds(self.score, params, probabilities, self.thresholds_)
+        return set_builder(self.score, params, self.thresholds_, dtype)

@@ -16,12 +16,12 @@ from typing import Any
 import numpy as np
 
 from hcp._base import ConformalClassifierMixin
-from hcp._sets import lac_floors, lac_sets
+from hcp._sets import lac_floors
 from hcp._validation import SUM_TOLERANCE, check_alpha, check_class_alpha, check_class_set
 from hcp.alpha import semantic_alpha
 from hcp.calibration import CalibrationStage
 from hcp.quantile import conformal_rank, conformal_ranks
-from hcp.scores import DEFAULT_EPSILON, background_mask, kl_scores, occupied_scores
+from hcp.scores import DEFAULT_EPSILON, background_mask, kl_scores, lac_scores, occupied_scores
 
 __all__ = ["HierarchicalConformalClassifier", "GEOMETRIC_SCORE_NAMES"]
 
@@ -75,13 +75,16 @@ class _SemanticStage(CalibrationStage):
         self.model = model
         self.n_groups = model.n_classes_
         self.tally_size = model.n_classes_
+        self.occupied_of: dict = {}  # occupied-mask functions per input dtype
 
     def score_rows(self, probabilities, labels):
         model = self.model
         rows = np.flatnonzero(~model.background_[labels])
-        occupied = model._occupied(probabilities[rows])
+        if probabilities.dtype not in self.occupied_of:
+            self.occupied_of[probabilities.dtype] = model._occupied_builder(probabilities.dtype)
+        occupied = self.occupied_of[probabilities.dtype](probabilities[rows])
         hit = rows[occupied]
-        scores = 1.0 - probabilities[hit, labels[hit]].astype(np.float64)
+        scores = lac_scores(probabilities[hit], labels[hit])
         misses = np.bincount(labels[rows[~occupied]], minlength=model.n_classes_)
         return scores, labels[hit], misses.astype(np.int64)
 
@@ -278,7 +281,7 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
     # -- geometric level -----------------------------------------------------------------
     def _geometric_scores_of_labels(self, probabilities: np.ndarray, labels: np.ndarray):
         if self.geometric_score == "lac":
-            return 1.0 - probabilities[np.arange(labels.shape[0]), labels].astype(np.float64)
+            return lac_scores(probabilities, labels)
         return self._label_free_scores(probabilities)
 
     def _label_free_scores(self, probabilities: np.ndarray) -> np.ndarray:
@@ -286,55 +289,73 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
             return kl_scores(probabilities, np.flatnonzero(self.background_), self.epsilon)
         return occupied_scores(probabilities, np.flatnonzero(self.background_))
 
-    def _occupied(self, probabilities: np.ndarray) -> np.ndarray:
-        """Predicted-occupied mask; exact (same as comparing the float64 scores) but screened."""
+    def _occupied_builder(self, dtype: np.dtype):
+        """Function from probability rows of ``dtype`` to the predicted-occupied mask.
+
+        Exact — the same decisions as comparing the float64 geometric scores with the gate —
+        but rows whose score provably clears the gate are decided from the background mass
+        alone, so confident empty rows cost no logarithms.
+        """
         rare = self.rare_classes_
         if self.geometric_score == "lac":
-            floors = lac_floors(self.occupied_thresholds_[rare], probabilities.dtype)
-            return (probabilities[:, rare] >= floors[None, :]).any(axis=1)
+            floors = lac_floors(self.occupied_thresholds_[rare], dtype)[None, :]
+            return lambda block: (block[:, rare] >= floors).any(axis=1)
         gate = float(np.max(self.occupied_thresholds_[rare]))
-        n = probabilities.shape[0]
         if gate == np.inf:
-            return np.ones(n, dtype=bool)
+            return lambda block: np.ones(block.shape[0], dtype=bool)
         background = np.flatnonzero(self.background_)
-        mass = probabilities[:, background].sum(axis=1, dtype=np.float64)
-        tolerance = SUM_TOLERANCE[probabilities.dtype]
+        n_background = background.shape[0]
+        n_other = self.n_classes_ - n_background
+        tolerance = SUM_TOLERANCE[np.dtype(dtype)]
         margin = _MARGIN * (1.0 + abs(gate))
-        if self.geometric_score == "occupied":
-            # s = 1 - (non-background mass) and rows sum to 1 ± tolerance: s = mass ± tolerance.
-            sure_out = mass - tolerance > gate + margin
-            sure_in = mass + tolerance < gate - margin
-        else:
-            # Log-sum inequality: sum_B p log p >= b log(b/|B|), sum_O p log p >= t log(t/|O|),
-            # with t within tolerance of 1 - b; so s_kl >= a function of b alone.
-            n_other = probabilities.shape[1] - background.shape[0]
-            low = np.maximum(1.0 - mass - tolerance, 0.0)
-            high = np.maximum(1.0 - mass + tolerance, 0.0)
-            t_min = np.clip(n_other / np.e, low, high)
-            bound = (
-                _xlogx_over(mass, background.shape[0])
-                + _xlogx_over(t_min, n_other)
-                - np.log(self.epsilon) * mass
-            )
-            sure_out = bound > gate + margin
-            sure_in = np.zeros(n, dtype=bool)
-        result = sure_in.copy()
-        unsure = np.flatnonzero(~sure_out & ~sure_in)
-        if unsure.size:
-            result[unsure] = self._label_free_scores(probabilities[unsure]) <= gate
-        return result
+        log_epsilon = np.log(self.epsilon)
+
+        def occupied(block: np.ndarray) -> np.ndarray:
+            mass = block[:, background].sum(axis=1, dtype=np.float64)
+            if self.geometric_score == "occupied":
+                # s = 1 - (non-background mass), rows sum to 1 ± tolerance: s = mass ± tolerance.
+                sure_out = mass - tolerance > gate + margin
+                sure_in = mass + tolerance < gate - margin
+            else:
+                # Log-sum inequality: sum_B p log p >= b log(b/|B|) and
+                # sum_O p log p >= t log(t/|O|) with t within tolerance of 1 - b.
+                low = np.maximum(1.0 - mass - tolerance, 0.0)
+                high = np.maximum(1.0 - mass + tolerance, 0.0)
+                t_min = np.clip(n_other / np.e, low, high)
+                bound = (
+                    _xlogx_over(mass, n_background)
+                    + _xlogx_over(t_min, n_other)
+                    - log_epsilon * mass
+                )
+                sure_out = bound > gate + margin
+                sure_in = np.zeros(block.shape[0], dtype=bool)
+            result = sure_in.copy()
+            unsure = np.flatnonzero(~sure_out & ~sure_in)
+            if unsure.size:
+                result[unsure] = self._label_free_scores(block[unsure]) <= gate
+            return result
+
+        return occupied
 
     def predict_occupied(self, X: Any) -> np.ndarray:
         """Geometric level: ``(n,)`` bool, True where some rare class passes its gate."""
-        return self._occupied(self._fitted_probabilities(X))
+        self._check_fitted()
+        return self._map_blocks(X, "_occupied_builder", None)
 
     # -- semantic level ------------------------------------------------------------------
-    def _sets_from_probabilities(self, probabilities: np.ndarray) -> np.ndarray:
-        occupied = self._occupied(probabilities)
-        sets = np.zeros(probabilities.shape, dtype=bool)
-        sets[np.ix_(~occupied, self.background_)] = True
-        rows = np.flatnonzero(occupied)
-        if rows.size:
-            thresholds = np.where(self.background_, -np.inf, self.semantic_thresholds_)
-            sets[rows] = lac_sets(probabilities[rows], thresholds)
-        return sets
+    def _set_builder(self, dtype: np.dtype):
+        occupied_of = self._occupied_builder(dtype)
+        thresholds = np.where(self.background_, -np.inf, self.semantic_thresholds_)
+        floors = lac_floors(thresholds, dtype)[None, :]
+        background = self.background_
+
+        def build(block: np.ndarray) -> np.ndarray:
+            occupied = occupied_of(block)
+            sets = np.zeros(block.shape, dtype=bool)
+            sets[np.ix_(~occupied, background)] = True
+            rows = np.flatnonzero(occupied)
+            if rows.size:
+                sets[rows] = block[rows] >= floors
+            return sets
+
+        return build

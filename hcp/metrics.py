@@ -139,7 +139,6 @@ def expected_calibration_error(probabilities: Any, y: Any, n_bins: int = 15) -> 
     confidence = p.max(axis=1).astype(np.float64)
     correct = (np.argmax(p, axis=1) == labels).astype(np.float64)
     bins = np.clip(np.ceil(confidence * n_bins).astype(np.int64) - 1, 0, n_bins - 1)
-    count = np.bincount(bins, minlength=n_bins)
     conf_sum = np.bincount(bins, weights=confidence, minlength=n_bins)
     acc_sum = np.bincount(bins, weights=correct, minlength=n_bins)
     return float(np.abs(conf_sum - acc_sum).sum() / labels.size)

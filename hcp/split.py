@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from hcp._base import ConformalClassifierMixin
-from hcp._label_scores import check_score, sets_from_thresholds, true_label_scores
+from hcp._label_scores import check_score, set_builder, true_label_scores
 from hcp._validation import check_alpha
 from hcp.calibration import CalibrationStage
 from hcp.quantile import conformal_rank
@@ -89,6 +89,6 @@ class SplitConformalClassifier(ConformalClassifierMixin):
         params = check_score(self.score, self.score_params)
         return [_MarginalStage(self, params, check_alpha(self.alpha))]
 
-    def _sets_from_probabilities(self, probabilities: np.ndarray) -> np.ndarray:
+    def _set_builder(self, dtype: np.dtype):
         params = check_score(self.score, self.score_params)
-        return sets_from_thresholds(self.score, params, probabilities, self.threshold_)
+        return set_builder(self.score, params, self.threshold_, dtype)

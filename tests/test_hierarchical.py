@@ -1,0 +1,201 @@
+import math
+import warnings
+
+import numpy as np
+import pytest
+from rowdata import make_rows
+
+from hcp import HierarchicalConformalClassifier, load_json
+
+
+def slow_kl(row, background, eps):
+    total = 0.0
+    for i, value in enumerate(map(float, row)):
+        if value > 0:
+            total += value * math.log(value / eps) if i in background else value * math.log(value)
+    return total
+
+
+def slow_geometric(row, y, score, background, eps):
+    if score == "kl":
+        return slow_kl(row, background, eps)
+    if score == "occupied":
+        return 1.0 - sum(float(row[i]) for i in range(len(row)) if i not in background)
+    return 1.0 - float(row[y])
+
+
+def quantile(values, alpha):
+    k = math.ceil((len(values) + 1) * (1 - alpha) - 1e-12)
+    return math.inf if k > len(values) else sorted(values)[k - 1]
+
+
+def algorithm_1(p_cal, y_cal, p_test, alpha, rare, occupied_alpha, background, score, eps):
+    """A line-by-line transcription of the paper's Algorithm 1, one row at a time."""
+    p_cal, p_test = p_cal.astype(np.float64), p_test.astype(np.float64)
+    k = p_cal.shape[1]
+    scores = {y: [] for y in rare}
+    for row, y in zip(p_cal, y_cal, strict=True):
+        if y in rare:
+            scores[y].append(slow_geometric(row, y, score, background, eps))
+    q_o = {y: quantile(scores[y], occupied_alpha[y]) for y in rare}
+
+    def occupied(row):
+        return any(slow_geometric(row, y, score, background, eps) <= q_o[y] for y in rare)
+
+    semantic = {y: [] for y in range(k) if y not in background}
+    tp = dict.fromkeys(semantic, 0)
+    fn = dict.fromkeys(semantic, 0)
+    for row, y in zip(p_cal, y_cal, strict=True):
+        if y in background:
+            continue
+        if occupied(row):
+            semantic[y].append(1.0 - float(row[y]))
+            tp[y] += 1
+        else:
+            fn[y] += 1
+    q_s = {}
+    for y in semantic:
+        a_o = occupied_alpha[y] if y in rare else (
+            fn[y] / (tp[y] + fn[y]) if tp[y] + fn[y] else float("nan"))
+        a_s = 1 - (1 - alpha[y]) / (1 - a_o) if a_o != 1 else -math.inf
+        q_s[y] = math.inf if (math.isnan(a_s) or a_s <= 0) else quantile(semantic[y], a_s)
+    occupied_mask = np.array([occupied(row) for row in p_test])
+    sets = np.zeros(p_test.shape, dtype=bool)
+    for i, row in enumerate(p_test):
+        if occupied_mask[i]:
+            for y in semantic:
+                sets[i, y] = 1.0 - float(row[y]) <= q_s[y]
+        else:
+            for b in background:
+                sets[i, b] = True
+    return sets, occupied_mask, q_o, q_s
+
+
+@pytest.mark.parametrize("score", ["kl", "lac", "occupied"])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32, np.float16])
+def test_equals_algorithm_1(score, dtype):
+    p, y = make_rows(3000, 6, seed=5, rare=[4, 5], empty_share=0.85, dtype=dtype)
+    alpha = np.array([0.1, 0.1, 0.15, 0.2, 0.1, 0.1])
+    occupied_alpha = {4: 0.05, 5: 0.08}
+    model = HierarchicalConformalClassifier(
+        alpha=alpha, rare_classes=[4, 5], occupied_alpha=occupied_alpha,
+        geometric_score=score, epsilon=0.01,
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        model.fit(p[:1500], y[:1500])
+    sets, occ, q_o, q_s = algorithm_1(
+        p[:1500], y[:1500], p[1500:], alpha, [4, 5], occupied_alpha, [0], score, 0.01
+    )
+    np.testing.assert_array_equal(model.predict_occupied(p[1500:]), occ)
+    np.testing.assert_array_equal(model.predict_set(p[1500:]), sets)
+    for c, value in q_o.items():  # geometric sums may differ in the last bit (summation order)
+        assert model.occupied_thresholds_[c] == pytest.approx(value, rel=1e-13, abs=1e-13)
+    for c, value in q_s.items():
+        assert model.semantic_thresholds_[c] == value
+    assert np.isnan(model.occupied_thresholds_[[0, 1, 2, 3]]).all()
+
+
+def test_background_set_generalises():
+    p, y = make_rows(3000, 6, seed=8, rare=[4], empty_share=0.8)
+    alpha = np.full(6, 0.15)
+    model = HierarchicalConformalClassifier(
+        alpha=alpha, rare_classes=[4], occupied_alpha=0.1, empty_class=[0, 3], epsilon=0.05
+    ).fit(p[:1500], y[:1500])
+    sets, occ, _, _ = algorithm_1(
+        p[:1500], y[:1500], p[1500:], alpha, [4], {4: 0.1}, [0, 3], "kl", 0.05
+    )
+    np.testing.assert_array_equal(model.predict_set(p[1500:]), sets)
+    np.testing.assert_array_equal(model.predict_occupied(p[1500:]), occ)
+    got = model.predict_set(p[1500:])
+    assert (got[~occ][:, [0, 3]]).all() and not got[~occ][:, [1, 2, 4, 5]].any()
+    assert np.isnan(model.semantic_thresholds_[[0, 3]]).all()
+
+
+def test_screening_matches_plain_scores_on_confident_rows():
+    # Confident empty rows are screened out by the entropy bound; decisions must not change.
+    p, y = make_rows(4000, 8, seed=9, rare=[7], empty_share=0.9)
+    p[y == 0] = 0.999 * np.eye(8)[0] + 0.001 / 8
+    for score in ("kl", "occupied"):
+        model = HierarchicalConformalClassifier(
+            alpha=0.2, rare_classes=[7], occupied_alpha=0.1, geometric_score=score
+        ).fit(p[:2000], y[:2000])
+        plain = model._label_free_scores(p[2000:]) <= np.nanmax(model.occupied_thresholds_)
+        np.testing.assert_array_equal(model.predict_occupied(p[2000:]), plain)
+
+
+def test_fitted_attributes_follow_proposition_1():
+    p, y = make_rows(4000, 5, seed=2, rare=[4], empty_share=0.85)
+    model = HierarchicalConformalClassifier(alpha=0.2, rare_classes=[4], occupied_alpha=0.1)
+    model.fit(p, y)
+    total = model.occupied_hits_ + model.occupied_misses_
+    for c in (1, 2, 3):
+        assert model.occupied_alpha_[c] == model.occupied_misses_[c] / total[c]
+    assert model.occupied_alpha_[4] == 0.1
+    expected = 1 - (1 - model.alpha_) / (1 - model.occupied_alpha_)
+    np.testing.assert_allclose(model.semantic_alpha_[1:], expected[1:])
+    assert np.isnan(model.alpha_[0]) and np.isnan(model.semantic_alpha_[0])
+
+
+def test_even_split_rule():
+    p, y = make_rows(3000, 5, seed=2, rare=[4], empty_share=0.85)
+    model = HierarchicalConformalClassifier(alpha=0.19, rare_classes=[4], occupied_alpha="even")
+    model.fit(p, y)
+    assert model.occupied_alpha_[4] == pytest.approx(0.1)
+    assert model.semantic_alpha_[4] == pytest.approx(0.1)
+
+
+def test_unattainable_target_warns_and_keeps_every_occupied_label():
+    p, y = make_rows(3000, 5, seed=3, rare=[4], empty_share=0.85)
+    model = HierarchicalConformalClassifier(alpha=0.05, rare_classes=[4], occupied_alpha=0.3)
+    with pytest.warns(UserWarning, match=r"class 4: target coverage 0\.95 is unattainable"):
+        model.fit(p, y)
+    assert model.semantic_thresholds_[4] == math.inf
+    sets = model.predict_set(p)
+    occ = model.predict_occupied(p)
+    assert sets[occ, 4].all()
+
+
+def test_rare_class_without_calibration_rows_is_an_error():
+    p, y = make_rows(500, 5, seed=3)
+    y[y == 4] = 1
+    with pytest.raises(ValueError, match=r"rare_classes: class \[4\] has no calibration rows"):
+        HierarchicalConformalClassifier(rare_classes=[4]).fit(p, y)
+
+
+def test_json_round_trip_exact():
+    p, y = make_rows(3000, 6, seed=4, rare=[5], empty_share=0.85, dtype=np.float32)
+    for score in ("kl", "lac", "occupied"):
+        model = HierarchicalConformalClassifier(
+            alpha=np.linspace(0.05, 0.3, 6), rare_classes=[4, 5], occupied_alpha={4: 0.1, 5: 0.05},
+            geometric_score=score,
+        ).fit(p[:1500], y[:1500])
+        loaded = load_json(model.to_json())
+        assert isinstance(loaded, HierarchicalConformalClassifier)
+        assert loaded.occupied_alpha == {4: 0.1, 5: 0.05}
+        np.testing.assert_array_equal(loaded.predict_set(p[1500:]), model.predict_set(p[1500:]))
+        np.testing.assert_array_equal(
+            loaded.predict_occupied(p[1500:]), model.predict_occupied(p[1500:])
+        )
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"rare_classes": None}, "rare_classes: HCP needs at least one"),
+        ({"rare_classes": []}, "rare_classes: HCP needs at least one"),
+        ({"rare_classes": [0]}, "includes a background class"),
+        ({"rare_classes": [9]}, "outside 0..4"),
+        ({"rare_classes": [4], "geometric_score": "entropy"}, "geometric_score"),
+        ({"rare_classes": [4], "epsilon": 0.0}, "epsilon"),
+        ({"rare_classes": [4], "occupied_alpha": {3: 0.1}}, "exactly the rare classes"),
+        ({"rare_classes": [4], "occupied_alpha": 1.5}, "occupied_alpha"),
+        ({"rare_classes": [4], "occupied_alpha": "half"}, "unknown rule"),
+        ({"rare_classes": [4], "alpha": [0.1, 0.2]}, "length 5"),
+        ({"rare_classes": [4], "empty_class": [0, 1, 2, 3, 4]}, "every class"),
+    ],
+)
+def test_bad_parameters(kwargs, message):
+    p, y = make_rows(300, 5, seed=0)
+    with pytest.raises((ValueError, TypeError), match=message):
+        HierarchicalConformalClassifier(**kwargs).fit(p, y)
