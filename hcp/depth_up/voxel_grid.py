@@ -50,8 +50,9 @@ __all__ = [
     "truncation_error_bound",
 ]
 
-#: Rays handled together; bounds the traversal state (about 200 bytes per ray).
-DEFAULT_RAY_CHUNK = 1 << 20
+#: Pixels traversed together (whole image rows); bounds the traversal state, which takes a few
+#: hundred bytes per ray.
+DEFAULT_RAY_CHUNK = 1 << 18
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
@@ -104,10 +105,8 @@ def _pixel_lines(camera: _Camera, frame: int, rows: slice) -> tuple[Tensor, Tens
     ray_y = (row_ids - cy) / fy
     transform = camera.cam_to_grid[frame]
     rotation = transform[:3, :3] / camera.voxel_size
-    slope = (
-        rotation[:, 0, None, None] * ray_x + rotation[:, 1, None, None] * ray_y[:, None]
-        + rotation[:, 2, None, None]
-    )
+    slope = rotation[:, 0, None, None] * ray_x + rotation[:, 1, None, None] * ray_y[:, None]
+    slope += rotation[:, 2, None, None]
     start = (transform[:3, 3] - camera.origin) / camera.voxel_size
     return start[:, None], slope.reshape(3, -1)
 
@@ -186,8 +185,11 @@ def _plan(
     at_high = (cells - start) * inverse_slope
     inside = (start >= 0) & (start < cells)
     never = torch.where(inside, -math.inf, math.inf).to(dtype)
-    enter = torch.where(flat, never, torch.minimum(at_low, at_high)).amax(0)
-    leave = torch.where(flat, -never, torch.maximum(at_low, at_high)).amin(0)
+    enter = torch.minimum(at_low, at_high)
+    leave = torch.maximum(at_low, at_high, out=at_high)
+    enter = torch.where(flat, never, enter, out=enter).amax(0)
+    leave = torch.where(flat, -never, leave, out=leave).amin(0)
+    del at_low, at_high
     window_low = depth - truncate * spread
     window_high = depth + truncate * spread
     z_start = torch.maximum(window_low.clamp_min(0), enter)
@@ -200,11 +202,12 @@ def _plan(
 
     # Voxels at both window ends, and the arithmetic progressions of plane crossings.
     top = cells - 1
-    first_voxel = torch.minimum(torch.addcmul(start, slope, z_start).floor_().clamp_min_(0), top)
-    last_voxel = torch.minimum(torch.addcmul(start, slope, z_end).floor_().clamp_min_(0), top)
-    crossings = (last_voxel - first_voxel).abs_()
+    first_voxel = torch.addcmul(start, slope, z_start).floor_().clamp_min_(0)
+    torch.minimum(first_voxel, top, out=first_voxel)
+    last_voxel = torch.addcmul(start, slope, z_end).floor_().clamp_min_(0)
+    crossings = torch.minimum(last_voxel, top, out=last_voxel).sub_(first_voxel).abs_()
     upward = slope >= 0
-    first_crossing = (first_voxel + upward.to(dtype) - start) * inverse_slope
+    first_crossing = (first_voxel - start).add_(upward.to(dtype)).mul_(inverse_slope)
     direction = upward.to(index_dtype).mul_(2).sub_(1)
 
     frame_base = frame * camera.n_cells
@@ -543,7 +546,8 @@ def probabilistic_voxel_grid(
     truncate : float
         Half-width ``k`` of the depth window in standard deviations.
     ray_chunk : int
-        Rays traversed together (bounds memory at roughly 200 bytes per ray).
+        Pixels traversed together, rounded to whole image rows (at least one row); bounds
+        the memory of the traversal state (a few hundred bytes per ray).
 
     Returns
     -------
