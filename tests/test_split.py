@@ -2,9 +2,9 @@ import math
 
 import numpy as np
 import pytest
-from rowdata import make_rows
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from rowdata import make_rows
 from sklearn.base import clone
 from sklearn.exceptions import NotFittedError
 from sklearn.linear_model import LogisticRegression

@@ -26,3 +26,28 @@ __all__ = [
 
 # --- streaming calibration, synthetic world, command-line helpers (added by the lead) ------
 # Import them below and extend __all__ with `__all__ += [...]`.
+from hcp.occ.stream import LazyScans, fit_stream, predict_scan  # noqa: E402
+from hcp.occ.synthetic import (  # noqa: E402
+    DepthErrorModel,
+    Frame,
+    Scene,
+    frame_stream,
+    kitti_camera,
+    make_frame,
+    make_scene,
+    scene_stream,
+)
+
+__all__ += [
+    "DepthErrorModel",
+    "Frame",
+    "LazyScans",
+    "Scene",
+    "fit_stream",
+    "frame_stream",
+    "kitti_camera",
+    "make_frame",
+    "make_scene",
+    "predict_scan",
+    "scene_stream",
+]

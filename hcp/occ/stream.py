@@ -1,0 +1,143 @@
+"""Calibrating and predicting on folders of voxel volumes, one scan at a time.
+
+:func:`fit_stream` turns each scan's ``(K, X, Y, Z)`` volume into calibration rows with
+:func:`hcp.occ.grid_to_rows` (label 255 and invalid voxels skipped) and runs the exact
+multi-pass selection of :func:`hcp.streaming.fit_streaming`: the thresholds equal an in-memory
+``fit`` on all rows concatenated, bit for bit, while memory holds one scan at a time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+import numpy as np
+
+from hcp.occ.grid import grid_to_rows, rows_to_grid
+from hcp.occ.sets import pack_sets
+from hcp.streaming import fit_streaming
+
+__all__ = ["LazyScans", "fit_stream", "predict_scan"]
+
+
+class LazyScans:
+    """A re-iterable of scans that loads each one only when it is reached.
+
+    Parameters
+    ----------
+    items : sequence
+        One entry per scan (e.g. a pair of file paths).
+    load : callable
+        ``load(item)`` returns ``(probs, labels)`` or ``(probs, labels, valid)``.
+
+    Examples
+    --------
+    >>> scans = LazyScans([1, 2], lambda n: (np.full((2, 1, 1, n), 0.5), np.zeros((1, 1, n))))
+    >>> [probs.shape for probs, labels in scans]
+    [(2, 1, 1, 1), (2, 1, 1, 2)]
+    """
+
+    def __init__(self, items: Sequence, load: Callable[[Any], tuple]):
+        self.items = list(items)
+        self.load = load
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __iter__(self):
+        for item in self.items:
+            yield self.load(item)
+
+
+class _ScanRows:
+    """Re-iterable view of scans as calibration row chunks."""
+
+    def __init__(self, scans: Iterable, logits: bool, ignore_index: int):
+        self.scans, self.logits, self.ignore_index = scans, logits, ignore_index
+
+    def __iter__(self):
+        for index, scan in enumerate(self.scans):
+            if not isinstance(scan, tuple | list) or len(scan) not in (2, 3):
+                raise TypeError(
+                    f"scans: item {index} must be (probs, labels) or (probs, labels, valid)"
+                )
+            probs, labels = scan[0], scan[1]
+            valid = scan[2] if len(scan) == 3 else None
+            if labels is None:
+                raise ValueError(f"scans: item {index} has no labels; calibration needs them")
+            try:
+                rows = grid_to_rows(probs, labels, valid, logits=self.logits,
+                                    ignore_index=self.ignore_index)
+            except (ValueError, TypeError) as error:
+                raise type(error)(f"scan {index}: {error}") from None
+            yield rows.rows, rows.labels
+
+
+def fit_stream(estimator: Any, scans: Iterable, *, logits: bool = False,
+               ignore_index: int = 255, progress: bool = False,
+               max_candidates: int = 4_000_000):
+    """Calibrate a conformal classifier on many voxel scans with bounded memory, exactly.
+
+    Parameters
+    ----------
+    estimator : SplitConformalClassifier, ClassConditionalConformalClassifier or
+        HierarchicalConformalClassifier (with ``estimator=None``)
+    scans : re-iterable of ``(probs (K, X, Y, Z), labels (X, Y, Z))`` or
+        ``(probs, labels, valid)``
+        Read several times (a list of memory maps, or :class:`LazyScans` over file paths).
+    logits : bool
+        The volumes hold logits; a softmax is applied per voxel.
+    ignore_index : int
+        Label of voxels never calibrated on (255).
+    progress : bool
+        tqdm progress over scan reads.
+    max_candidates : int
+        See :func:`hcp.streaming.fit_streaming`.
+
+    Returns
+    -------
+    estimator, fitted (thresholds equal to ``estimator.fit`` on all rows concatenated).
+
+    Examples
+    --------
+    >>> import hcp
+    >>> rng = np.random.default_rng(0)
+    >>> scans = [(rng.dirichlet(np.ones(3), size=(4, 4, 2)).transpose(3, 0, 1, 2),
+    ...           rng.integers(0, 3, size=(4, 4, 2))) for _ in range(3)]
+    >>> model = fit_stream(hcp.SplitConformalClassifier(alpha=0.2), scans)
+    >>> model.n_calibration_
+    96
+    """
+    rows = _ScanRows(scans, logits, ignore_index)
+    if iter(scans) is scans:
+        raise TypeError(
+            "scans: must be re-iterable (a list or hcp.occ.LazyScans); calibration reads the "
+            "scans several times and a generator can only be read once"
+        )
+    return fit_streaming(estimator, rows, max_candidates=max_candidates, progress=progress,
+                         description="calibrating (scan reads)")
+
+
+def predict_scan(estimator: Any, probs: np.ndarray, valid: np.ndarray | None = None, *,
+                 logits: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Prediction sets of one scan as a packed ``(X, Y, Z)`` uint32 grid (bit k = class k),
+    and the HCP occupied mask (``None`` for SCP/CCCP). Invalid voxels hold 0 / False.
+
+    Examples
+    --------
+    >>> import hcp
+    >>> probs = np.full((2, 2, 2, 1), 0.5); probs[0, 0] = 0.9; probs[1, 0] = 0.1
+    >>> model = hcp.SplitConformalClassifier(alpha=0.5).fit(probs.reshape(2, -1).T, [0, 0, 1, 1])
+    >>> packed, occupied = predict_scan(model, probs)
+    >>> packed.shape, occupied is None
+    ((2, 2, 1), True)
+    """
+    grid_shape = np.shape(probs)[1:]
+    rows = grid_to_rows(probs, None, valid, logits=logits)
+    packed = rows_to_grid(pack_sets(estimator.predict_set(rows.rows)), rows.index, grid_shape,
+                          fill=0).astype(np.uint32)
+    occupied = None
+    if hasattr(estimator, "predict_occupied"):
+        occupied = rows_to_grid(estimator.predict_occupied(rows.rows), rows.index, grid_shape,
+                                fill=False).astype(bool)
+    return packed, occupied

@@ -1,0 +1,97 @@
+import warnings
+
+import numpy as np
+import pytest
+
+import hcp
+from hcp.occ import LazyScans, fit_stream, grid_to_rows, predict_scan, unpack_sets
+from hcp.occ.datasets.model_outputs import read_probabilities, write_probabilities
+
+
+def random_scan(rng, shape, k=6, dtype=np.float32):
+    labels = rng.choice(k, size=shape, p=[0.85, 0.05, 0.04, 0.03, 0.02, 0.01]).astype(np.uint8)
+    logits = rng.normal(size=(k, *shape))
+    onehot = np.moveaxis(np.eye(k)[labels], -1, 0)
+    logits += 2.5 * onehot * rng.uniform(0, 1.5, size=shape)
+    probs = np.exp(logits - logits.max(axis=0))
+    probs = (probs / probs.sum(axis=0)).astype(dtype)
+    labels[rng.random(shape) < 0.1] = 255
+    valid = rng.random(shape) > 0.05
+    return probs, labels, valid
+
+
+MODELS = [
+    lambda: hcp.SplitConformalClassifier(alpha=0.1),
+    lambda: hcp.ClassConditionalConformalClassifier(alpha=0.1),
+    lambda: hcp.HierarchicalConformalClassifier(alpha=0.2, rare_classes=[4, 5],
+                                                occupied_alpha=0.1),
+]
+
+
+@pytest.mark.parametrize("make_model", MODELS)
+@pytest.mark.parametrize("dtype", [np.float16, np.float32])
+def test_fit_stream_equals_in_memory_fit(make_model, dtype):
+    rng = np.random.default_rng(0)
+    shapes = [(8, 8, 4), (5, 9, 3), (12, 6, 2), (3, 3, 3)]  # uneven scans
+    scans = [random_scan(rng, s, dtype=dtype) for s in shapes]
+    rows = [grid_to_rows(p, y, v) for p, y, v in scans]
+    P = np.concatenate([r.rows for r in rows])
+    y = np.concatenate([r.labels for r in rows])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        streamed = fit_stream(make_model(), scans, max_candidates=10)
+        memory = make_model().fit(P, y)
+    assert streamed.n_calibration_ == memory.n_calibration_ == len(y)
+    for name in ("threshold_", "thresholds_", "occupied_thresholds_", "semantic_thresholds_"):
+        if hasattr(memory, name):
+            assert np.asarray(getattr(streamed, name)).tobytes() == \
+                np.asarray(getattr(memory, name)).tobytes()
+
+
+def test_lazy_scans_from_memory_mapped_files(tmp_path):
+    rng = np.random.default_rng(1)
+    items = []
+    for i in range(3):
+        probs, labels, _ = random_scan(rng, (6, 6, 3), dtype=np.float16)
+        write_probabilities(tmp_path / f"{i:06d}.npy", probs)
+        np.save(tmp_path / f"{i:06d}_labels.npy", labels)
+        items.append(i)
+
+    def load(i):
+        return read_probabilities(tmp_path / f"{i:06d}.npy"), np.load(
+            tmp_path / f"{i:06d}_labels.npy")
+
+    scans = LazyScans(items, load)
+    model = fit_stream(hcp.ClassConditionalConformalClassifier(alpha=0.1), scans)
+    rows = [grid_to_rows(*load(i)) for i in items]
+    memory = hcp.ClassConditionalConformalClassifier(alpha=0.1).fit(
+        np.concatenate([r.rows for r in rows]), np.concatenate([r.labels for r in rows]))
+    np.testing.assert_array_equal(model.thresholds_, memory.thresholds_)
+
+
+def test_predict_scan_round_trips_sets():
+    rng = np.random.default_rng(2)
+    probs, labels, valid = random_scan(rng, (12, 10, 6))
+    model = hcp.HierarchicalConformalClassifier(alpha=0.2, rare_classes=[5],
+                                                occupied_alpha=0.1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        model.fit(grid_to_rows(probs, labels).rows, grid_to_rows(probs, labels).labels)
+    packed, occupied = predict_scan(model, probs, valid)
+    rows = grid_to_rows(probs, None, valid)
+    sets = model.predict_set(rows.rows)
+    np.testing.assert_array_equal(unpack_sets(packed.reshape(-1)[rows.index], 6), sets)
+    np.testing.assert_array_equal(occupied.reshape(-1)[rows.index],
+                                  model.predict_occupied(rows.rows))
+    assert not packed[~valid].any() and not occupied[~valid].any()
+
+
+def test_bad_scans():
+    rng = np.random.default_rng(3)
+    probs, labels, _ = random_scan(rng, (4, 4, 2))
+    with pytest.raises(TypeError, match="re-iterable"):
+        fit_stream(hcp.SplitConformalClassifier(), iter([(probs, labels)]))
+    with pytest.raises(TypeError, match="item 0 must be"):
+        fit_stream(hcp.SplitConformalClassifier(), [probs])
+    with pytest.raises(ValueError, match="scan 1:"):
+        fit_stream(hcp.SplitConformalClassifier(), [(probs, labels), (probs, labels[:2])])
