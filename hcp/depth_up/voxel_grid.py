@@ -578,10 +578,11 @@ def probabilistic_voxel_grid(
     flat_sigma = sigma_maps.reshape(-1).contiguous()
     if torch.is_grad_enabled() and (flat_mean.requires_grad or flat_sigma.requires_grad):
         raw = _GaussianRayMass.apply(flat_mean, flat_sigma, camera, k, chunk, batch)
+        grid = raw.reshape(batch, *camera.grid_shape).clamp(max=1.0)
     else:
         with torch.no_grad():
             raw = _deposit(camera, flat_mean, flat_sigma, k, chunk, batch)
-    grid = raw.reshape(batch, *camera.grid_shape).clamp(max=1.0)
+        grid = raw.reshape(batch, *camera.grid_shape).clamp_(max=1.0)
     return grid if batched else grid[0]
 
 
