@@ -433,7 +433,7 @@ def _deposit_backward(
     grad_mean = torch.zeros_like(mean)
     grad_sigma = torch.zeros_like(sigma)
     for plan in _plans(camera, mean, sigma, truncate, ray_chunk, batch, for_gradient=True):
-        weight = grad_grid[plan.first_index.to(torch.int64)]
+        weight = grad_grid.index_select(0, plan.first_index.to(torch.int64))
         d_mean, d_sigma = _mass_partials(
             plan.first_start, plan.first_end, plan.erfc_scale, plan.erfc_offset,
             plan.start_is_free, plan.first_end_is_free,
@@ -450,7 +450,7 @@ def _deposit_backward(
                     z, end, step.erfc_scale[:m], step.erfc_offset[:m], None,
                     at_window_end & step.end_is_free[:m],
                 )
-                weight = grad_grid[index]
+                weight = grad_grid.index_select(0, index)
                 pass_mean[:m] += weight * d_mean
                 pass_sigma[:m] += weight * d_sigma
             ray_mean.index_add_(0, step.rows, pass_mean)

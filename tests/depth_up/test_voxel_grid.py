@@ -413,3 +413,26 @@ def test_bad_ray_chunk():
 def test_binary_grid_bad_depth_shape():
     with pytest.raises(ValueError, match="depth: expected shape"):
         binary_voxel_grid(torch.ones(2, 2, 2, 2), **GOOD)
+
+
+# ----------------------------------------------------------------------------- internals
+def test_cache_blocks_do_not_change_the_grid(monkeypatch):
+    from hcp.depth_up import voxel_grid
+
+    mean, sigma, *camera = random_scene(12, height=6, width=7)
+    expected = exact_reference(mean, sigma, *camera)
+    monkeypatch.setattr(voxel_grid, "_BLOCK", 5)  # many blocks of 5 rays
+    np.testing.assert_allclose(_pgc(mean, sigma, *camera).numpy(), expected, rtol=0, atol=1e-10)
+
+
+def test_flat_indices_beyond_float32_precision():
+    # 2 frames x 10.5 M voxels > 2**24: float32 traversal must index in float64 to stay exact
+    shape = (256, 256, 160)
+    mean = torch.tensor([[[3.0, 4.0]], [[5.0, 6.0]]])
+    sigma = torch.full_like(mean, 0.3)
+    pose = torch.eye(4)
+    arguments = ((10.0, 10.0, 0.5, 0.0), pose, (-50.0, -25.6, 0.0), 0.2, shape)  # x index 250
+    batched = probabilistic_voxel_grid(mean, sigma, *arguments)
+    last = probabilistic_voxel_grid(mean[1], sigma[1], *arguments)
+    torch.testing.assert_close(batched[1], last, rtol=0, atol=0)
+    assert float(batched[1].sum()) == pytest.approx(2.0, abs=1e-3)
