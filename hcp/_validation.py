@@ -165,7 +165,7 @@ def check_class_alpha(alpha: Any, n_classes: int, name: str = "alpha") -> np.nda
     """Validate a scalar or per-class error rate and return a float64 array of length K."""
     if np.ndim(alpha) == 0:
         return np.full(n_classes, check_alpha(alpha, name), dtype=np.float64)
-    array = np.asarray(alpha, dtype=np.float64)
+    array = np.array(alpha, dtype=np.float64)  # a copy: callers may edit the result
     if array.ndim != 1 or array.shape[0] != n_classes:
         raise ValueError(
             f"{name}: expected a scalar or an array of length {n_classes} (one per class), "

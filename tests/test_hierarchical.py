@@ -199,3 +199,10 @@ def test_bad_parameters(kwargs, message):
     p, y = make_rows(300, 5, seed=0)
     with pytest.raises((ValueError, TypeError), match=message):
         HierarchicalConformalClassifier(**kwargs).fit(p, y)
+
+
+def test_fit_does_not_modify_the_callers_alpha():
+    p, y = make_rows(2000, 5, seed=2, rare=[4], empty_share=0.8)
+    alpha = np.full(5, 0.2)
+    HierarchicalConformalClassifier(alpha=alpha, rare_classes=[4]).fit(p, y)
+    assert np.array_equal(alpha, np.full(5, 0.2))

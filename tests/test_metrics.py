@@ -1,0 +1,90 @@
+import numpy as np
+import pytest
+from rowdata import make_rows
+
+from hcp import HierarchicalConformalClassifier
+from hcp.metrics import (
+    average_set_size,
+    class_coverage,
+    coverage,
+    coverage_gap,
+    expected_calibration_error,
+    occupied_recall,
+    report,
+)
+
+
+def slow_metrics(sets, y, alpha, empty=0):
+    k = sets.shape[1]
+    per_class = []
+    for c in range(k):
+        rows = [i for i in range(len(y)) if y[i] == c]
+        per_class.append(sum(sets[i, c] for i in rows) / len(rows) if rows else np.nan)
+    gaps = [abs(per_class[c] - (1 - alpha[c])) for c in range(k)
+            if c != empty and not np.isnan(per_class[c])]
+    size = sum(sum(sets[i, c] for c in range(k) if c != empty) for i in range(len(y))) / len(y)
+    return np.array(per_class), float(np.mean(gaps)), size
+
+
+def test_metrics_equal_slow_reference():
+    rng = np.random.default_rng(0)
+    sets = rng.random((500, 5)) < 0.4
+    y = rng.integers(0, 5, size=500)
+    y[y == 3] = 2
+    alpha = np.array([0.1, 0.2, 0.1, 0.3, 0.05])
+    per_class, gap, size = slow_metrics(sets, y, alpha)
+    np.testing.assert_allclose(class_coverage(sets, y), per_class)
+    assert coverage_gap(sets, y, alpha) == pytest.approx(gap)
+    assert average_set_size(sets) == pytest.approx(size)
+    assert coverage(sets, y) == pytest.approx(np.mean(sets[np.arange(500), y]))
+
+
+def test_average_set_size_counts_every_row_and_skips_background():
+    sets = np.array([[True, False, False], [True, True, True]])
+    assert average_set_size(sets) == 1.0
+    assert average_set_size(sets, empty_class=[0, 2]) == 0.5
+
+
+def test_coverage_gap_accepts_nan_for_background():
+    sets = np.array([[True, True], [False, True]])
+    assert coverage_gap(sets, [0, 1], [np.nan, 0.1]) == pytest.approx(0.1)
+
+
+def test_occupied_recall_and_report_columns():
+    p, y = make_rows(3000, 5, seed=1, rare=[4], empty_share=0.8)
+    model = HierarchicalConformalClassifier(alpha=0.2, rare_classes=[4]).fit(p[:1500], y[:1500])
+    sets, occupied = model.predict_set(p[1500:]), model.predict_occupied(p[1500:])
+    table = report(sets, y[1500:], model.alpha_, occupied=occupied,
+                   class_names=["empty", "a", "b", "c", "rare"])
+    assert list(table["class"]) == ["empty", "a", "b", "c", "rare"]
+    np.testing.assert_allclose(table["occupied_recall"], occupied_recall(occupied, y[1500:], 5))
+    assert table.attrs["average_set_size"] == average_set_size(sets)
+    assert table.attrs["coverage_gap"] == pytest.approx(coverage_gap(sets, y[1500:], model.alpha_))
+
+
+def test_ece_equals_binned_reference():
+    p, y = make_rows(1000, 4, seed=3)
+    conf, pred = p.max(1), p.argmax(1)
+    total = 0.0
+    for b in range(15):
+        lo, hi = b / 15, (b + 1) / 15
+        rows = (conf > lo) & (conf <= hi) if b else (conf <= hi)
+        if rows.any():
+            total += rows.sum() * abs(conf[rows].mean() - (pred[rows] == y[rows]).mean())
+    assert expected_calibration_error(p, y) == pytest.approx(total / 1000)
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: coverage(np.ones((2, 2)), [0, 1]), "boolean"),
+        (lambda: coverage(np.ones((2, 2), bool), [0, 2]), "outside 0..1"),
+        (lambda: coverage_gap(np.ones((2, 2), bool), [0, 1], [0.1, 2.0]), "entry 1"),
+        (lambda: occupied_recall([1, 0], [0, 1], 2), "boolean"),
+        (lambda: report(np.ones((2, 2), bool), [0, 1], 0.1, class_names=["a"]), "2 names"),
+        (lambda: expected_calibration_error([[0.5, 0.5]], [0], n_bins=0), "n_bins"),
+    ],
+)
+def test_bad_input(call, message):
+    with pytest.raises((ValueError, TypeError), match=message):
+        call()

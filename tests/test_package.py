@@ -1,0 +1,15 @@
+import subprocess
+import sys
+
+
+def test_import_hcp_does_not_import_torch():
+    code = ("import sys, hcp, hcp.metrics, hcp.alpha, hcp.tradeoff, hcp.streaming, hcp.occ; "
+            "assert 'torch' not in sys.modules, 'torch imported'; "
+            "assert 'hcp.depth_up' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_py_typed_marker_ships():
+    import importlib.resources
+
+    assert importlib.resources.files("hcp").joinpath("py.typed").is_file()
