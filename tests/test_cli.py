@@ -1,0 +1,437 @@
+"""The ``hcp`` command line, end to end on small synthetic scans, against in-memory references."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import hcp
+from hcp import metrics
+from hcp.alpha import marginal_alpha, scaled_error_alpha
+from hcp.cli import main, sidecar_path
+from hcp.occ import SSCMetrics, grid_to_rows, unpack_sets
+from hcp.occ.datasets import semantickitti
+from hcp.occ.datasets.model_outputs import read_probabilities
+
+K = 6
+GRID = (8, 8, 4)
+RARE = [4, 5]
+CLASS_P = np.array([0.55, 0.2, 0.1, 0.07, 0.04, 0.04])
+N_SCANS = 5
+
+
+def _synthetic_scan(rng: np.random.Generator, n_classes: int, grid: tuple[int, ...],
+                    class_p: np.ndarray, dtype=np.float32):
+    """A probability volume that leans towards the true label, and the labels (some 255)."""
+    labels = rng.choice(n_classes, size=grid, p=class_p).astype(np.uint8)
+    concentration = np.ones(n_classes)
+    probs = rng.dirichlet(concentration, size=grid) * 0.6
+    one_hot = np.eye(n_classes)[labels]
+    probs = probs + 0.4 * one_hot
+    probs = probs / probs.sum(axis=-1, keepdims=True)
+    labels[rng.random(grid) < 0.05] = 255
+    return np.moveaxis(probs, -1, 0).astype(dtype), labels
+
+
+@pytest.fixture(scope="module")
+def npy_data(tmp_path_factory):
+    """Five (6, 8, 8, 4) float32 scans as .npy probabilities and .npy labels."""
+    root = tmp_path_factory.mktemp("npy")
+    rng = np.random.default_rng(7)
+    (root / "probs").mkdir()
+    (root / "labels").mkdir()
+    scans = []
+    for index in range(N_SCANS):
+        probs, labels = _synthetic_scan(rng, K, GRID, CLASS_P)
+        scan_id = f"{index:06d}"
+        np.save(root / "probs" / f"{scan_id}.npy", probs)
+        np.save(root / "labels" / f"{scan_id}.npy", labels)
+        scans.append((scan_id, probs, labels))
+    return root, scans
+
+
+def _all_rows(scans):
+    parts = [grid_to_rows(probs, labels) for _, probs, labels in scans]
+    return (np.concatenate([part.rows for part in parts]),
+            np.concatenate([part.labels for part in parts]).astype(np.int64))
+
+
+def _method_options(method: str) -> list[str]:
+    return ["--rare-classes", "4,5"] if method == "hcp" else []
+
+
+def _reference_model(method: str, alpha):
+    if method == "scp":
+        return hcp.SplitConformalClassifier(alpha=alpha)
+    if method == "cccp":
+        return hcp.ClassConditionalConformalClassifier(alpha=alpha)
+    return hcp.HierarchicalConformalClassifier(alpha=alpha, rare_classes=RARE,
+                                               occupied_alpha="even", empty_class=0)
+
+
+def _run(argv, capsys):
+    status = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return status, captured.out, captured.err
+
+
+@pytest.mark.parametrize("method", ["scp", "cccp", "hcp"])
+@pytest.mark.parametrize("level", [("--alpha", "0.1"), ("--lambda", "0.9")])
+def test_calibrate_predict_evaluate_match_in_memory(npy_data, tmp_path, capsys, method, level):
+    root, scans = npy_data
+    calib = tmp_path / "calib.json"
+    status, _, err = _run(
+        ["calibrate", "--probs", root / "probs", "--labels", root / "labels", "--format", "npy",
+         "--method", method, *level, *_method_options(method), "--out", calib, "--quiet"],
+        capsys,
+    )
+    assert status == 0, err
+    P, y = _all_rows(scans)
+
+    # α as the paper's λ protocol computes it on all rows at once.
+    if level[0] == "--alpha":
+        targets = np.full(K, 0.1)
+        fit_alpha = 0.1
+    else:
+        targets = scaled_error_alpha(P, y, scale=0.9)
+        fit_alpha = marginal_alpha(targets, y, K, exclude=0) if method == "scp" else targets
+    reference = _reference_model(method, fit_alpha).fit(P, y)
+    assert json.loads(calib.read_text()) == json.loads(reference.to_json())
+
+    config = json.loads(sidecar_path(calib).read_text())
+    assert config["method"] == method and config["n_scans"] == N_SCANS
+    assert config["n_calibration_rows"] == y.shape[0]
+    expected_targets = targets.copy()
+    if method == "hcp":
+        expected_targets[0] = np.nan
+    recorded = np.array([np.nan if v is None else v for v in config["target_alpha"]])
+    np.testing.assert_array_equal(recorded, expected_targets)
+    if level[0] == "--lambda":
+        assert config["alpha_protocol"]["kind"] == "lambda"
+        assert config["alpha_protocol"]["class_support"] == np.bincount(y, minlength=K).tolist()
+        if method == "scp":
+            assert config["alpha_protocol"]["scp_alpha"] == fit_alpha
+    if method == "hcp":
+        recorded_occ = [np.nan if v is None else v for v in config["hcp"]["occupied_alpha"]]
+        np.testing.assert_array_equal(recorded_occ, reference.occupied_alpha_)
+
+    # predict: packed grids unpack to predict_set on every voxel.
+    sets_dir = tmp_path / "sets"
+    status, _, err = _run(["predict", "--calibration", calib, "--probs", root / "probs",
+                           "--out", sets_dir, "--quiet"], capsys)
+    assert status == 0, err
+    for scan_id, probs, _ in scans:
+        voxel_rows = probs.reshape(K, -1).T
+        packed = np.load(sets_dir / f"{scan_id}_sets.npy")
+        assert packed.dtype == np.uint32 and packed.shape == GRID
+        expected = reference.predict_set(voxel_rows).reshape(*GRID, K)
+        np.testing.assert_array_equal(unpack_sets(packed, K), expected)
+        occupied_path = sets_dir / f"{scan_id}_occupied.npy"
+        if method == "hcp":
+            np.testing.assert_array_equal(np.load(occupied_path),
+                                          reference.predict_occupied(voxel_rows).reshape(GRID))
+        else:
+            assert not occupied_path.exists()
+
+    # evaluate: the streamed numbers equal hcp.metrics on all rows concatenated.
+    out_json, out_csv = tmp_path / "eval.json", tmp_path / "eval.csv"
+    status, out, err = _run(["evaluate", "--calibration", calib, "--probs", root / "probs",
+                             "--labels", root / "labels", "--json", out_json, "--csv", out_csv,
+                             "--quiet"], capsys)
+    assert status == 0, err
+    assert "CovGap" in out and "mIoU" in out
+    report = json.loads(out_json.read_text())
+    summary = report["summary"]
+    sets = reference.predict_set(P)
+    assert summary["coverage_gap"] == metrics.coverage_gap(sets, y, expected_targets, 0)
+    assert summary["average_set_size"] == metrics.average_set_size(sets, 0)
+    assert summary["coverage"] == metrics.coverage(sets, y)
+    assert summary["n_voxels"] == y.shape[0]
+    classes = report["classes"]
+    np.testing.assert_array_equal(
+        [np.nan if v is None else v for v in classes["coverage"]],
+        metrics.class_coverage(sets, y))
+    ssc = SSCMetrics(K, empty_class=0)
+    ssc.update(np.argmax(P, axis=1), y)
+    ssc_expected = ssc.compute()
+    for key in ("iou", "precision", "recall", "miou"):
+        assert summary["ssc"][key] == float(ssc_expected[key])
+    if method == "hcp":
+        occupied = reference.predict_occupied(P)
+        np.testing.assert_array_equal(
+            [np.nan if v is None else v for v in classes["occupied_recall"]],
+            metrics.occupied_recall(occupied, y, K))
+        truly = y != 0
+        tp = int(np.sum(occupied & truly))
+        fp = int(np.sum(occupied & ~truly))
+        fn = int(np.sum(~occupied & truly))
+        assert summary["hcp_geometry"]["iou"] == tp / (tp + fp + fn)
+        assert summary["hcp_geometry"]["recall"] == tp / (tp + fn)
+    else:
+        assert "occupied_recall" not in classes and "hcp_geometry" not in summary
+    table = pd.read_csv(out_csv)
+    assert len(table) == K and table["support"].tolist() == np.bincount(y, minlength=K).tolist()
+
+
+def test_logits_npz_are_softmaxed(tmp_path, capsys):
+    rng = np.random.default_rng(3)
+    (tmp_path / "probs").mkdir()
+    (tmp_path / "labels").mkdir()
+    rows, labels_all = [], []
+    for index in range(3):
+        logits = rng.normal(size=(K, *GRID)).astype(np.float32)
+        labels = rng.choice(K, size=GRID, p=CLASS_P).astype(np.uint8)
+        np.savez(tmp_path / "probs" / f"{index}.npz", logits=logits)
+        np.save(tmp_path / "labels" / f"{index}.npy", labels)
+        part = grid_to_rows(read_probabilities(tmp_path / "probs" / f"{index}.npz"), labels)
+        rows.append(part.rows)
+        labels_all.append(part.labels)
+    calib = tmp_path / "c.json"
+    status, _, err = _run(["calibrate", "--probs", tmp_path / "probs", "--labels",
+                           tmp_path / "labels", "--format", "npy", "--method", "cccp",
+                           "--alpha", "0.2", "--out", calib, "--quiet"], capsys)
+    assert status == 0, err
+    reference = hcp.ClassConditionalConformalClassifier(alpha=0.2).fit(
+        np.concatenate(rows), np.concatenate(labels_all))
+    assert json.loads(calib.read_text()) == json.loads(reference.to_json())
+
+
+def test_semantickitti_files_end_to_end(tmp_path, capsys):
+    """Two full 256 x 256 x 32 scans, float16, labels written as SemanticKITTI .label files.
+
+    An ``.invalid`` file beside each label leaves a 32 x 32 x 8 block observed, so
+    calibration reads the whole files but keeps few rows.
+    """
+    rng = np.random.default_rng(11)
+    n_classes = semantickitti.N_CLASSES
+    class_p = np.full(n_classes, 0.2 / (n_classes - 1))
+    class_p[0] = 0.8
+    (tmp_path / "probs").mkdir()
+    (tmp_path / "voxels").mkdir()
+    block = (slice(0, 32), slice(0, 32), slice(0, 8))
+    kept_rows, kept_labels = [], []
+    for scan_id in ("000000", "000005"):
+        small_probs, small_labels = _synthetic_scan(rng, n_classes, (32, 32, 8), class_p,
+                                                    dtype=np.float16)
+        probs = np.zeros((n_classes, *semantickitti.GRID_SHAPE), dtype=np.float16)
+        probs[0] = 1.0
+        probs[(slice(None), *block)] = small_probs
+        labels = np.zeros(semantickitti.GRID_SHAPE, dtype=np.uint8)
+        labels[block] = small_labels
+        invalid = np.ones(semantickitti.GRID_SHAPE, dtype=bool)
+        invalid[block] = False
+        np.save(tmp_path / "probs" / f"{scan_id}.npy", probs)
+        semantickitti.write_labels(tmp_path / "voxels" / f"{scan_id}.label",
+                                   semantickitti.raw_ids_from_labels(labels))
+        semantickitti.write_mask(tmp_path / "voxels" / f"{scan_id}.invalid", invalid)
+        part = grid_to_rows(small_probs, small_labels)
+        kept_rows.append(part.rows)
+        kept_labels.append(part.labels)
+    P, y = np.concatenate(kept_rows), np.concatenate(kept_labels).astype(np.int64)
+    calib = tmp_path / "hcp.json"
+    status, _, err = _run(["calibrate", "--probs", tmp_path / "probs", "--labels",
+                           tmp_path / "voxels", "--format", "semantickitti", "--method", "hcp",
+                           "--lambda", "0.86", "--rare-classes", "person,bicyclist",
+                           "--out", calib, "--quiet"], capsys)
+    assert status == 0, err
+    targets = scaled_error_alpha(P, y, scale=0.86)
+    reference = hcp.HierarchicalConformalClassifier(
+        alpha=targets, rare_classes=[6, 7], occupied_alpha="even").fit(P, y)
+    assert json.loads(calib.read_text()) == json.loads(reference.to_json())
+    out_json = tmp_path / "eval.json"
+    status, out, err = _run(["evaluate", "--calibration", calib, "--probs", tmp_path / "probs",
+                             "--labels", tmp_path / "voxels", "--json", out_json, "--quiet"],
+                            capsys)
+    assert status == 0, err
+    assert "person" in out
+    summary = json.loads(out_json.read_text())["summary"]
+    sets = reference.predict_set(P)
+    targets[0] = np.nan
+    assert summary["coverage_gap"] == metrics.coverage_gap(sets, y, targets, 0)
+    assert summary["average_set_size"] == metrics.average_set_size(sets, 0)
+
+
+def test_warnings_become_one_line(npy_data, tmp_path, capsys):
+    """An unattainable HCP target (α_o ≥ α) is reported as a one-line warning."""
+    root, _ = npy_data
+    status, _, err = _run(["calibrate", "--probs", root / "probs", "--labels", root / "labels",
+                           "--format", "npy", "--method", "hcp", "--alpha", "0.05",
+                           "--rare-classes", "4", "--occupied-alpha", "0.5",
+                           "--out", tmp_path / "c.json", "--quiet"], capsys)
+    assert status == 0
+    lines = err.strip().splitlines()
+    assert lines and all(line.startswith("hcp calibrate: warning: class") for line in lines)
+
+
+def test_demo_is_wired_to_run_demo(monkeypatch, tmp_path, capsys):
+    calls = []
+    fake = types.ModuleType("hcp.demo")
+    fake.run_demo = lambda out_dir, **kwargs: calls.append((out_dir, kwargs))
+    monkeypatch.setitem(sys.modules, "hcp.demo", fake)
+    status, _, _ = _run(["demo", "--out", tmp_path, "--quick", "--seed", "3", "--quiet"], capsys)
+    assert status == 0
+    assert calls == [(str(tmp_path), {"quick": True, "seed": 3, "progress": False})]
+
+
+def test_demo_missing_is_a_clear_error(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "hcp.demo", None)  # makes the import fail
+    status, _, err = _run(["demo", "--out", tmp_path], capsys)
+    assert status == 2
+    assert err.count("\n") == 1 and "demo is not available" in err
+
+
+def test_module_help_runs_as_a_subprocess():
+    result = subprocess.run([sys.executable, "-m", "hcp", "--help"], capture_output=True,
+                            text=True, timeout=60, check=False)
+    assert result.returncode == 0
+    for command in ("calibrate", "predict", "evaluate", "demo"):
+        assert command in result.stdout
+
+
+@pytest.mark.parametrize("command", ["calibrate", "predict", "evaluate", "demo"])
+def test_each_command_has_help_with_examples(command, capsys):
+    status, out, _ = _run([command, "--help"], capsys)
+    assert status == 0 and "examples:" in out and f"hcp {command}" in out
+
+
+# -- bad input: exit status 2, one line on stderr, no traceback -------------------------------
+def _calibrate_argv(root: Path, **changes) -> list:
+    options = {"--probs": root / "probs", "--labels": root / "labels", "--format": "npy",
+               "--method": "cccp", "--alpha": "0.1", "--out": root / "unused" / "c.json"}
+    options.update(changes)
+    argv: list = ["calibrate", "--quiet"]
+    for key, value in options.items():
+        if value is not None:
+            argv += [key, value]
+    return argv
+
+
+def _assert_one_line_error(status: int, err: str, *fragments: str) -> None:
+    assert status == 2
+    assert err.endswith("\n") and err.count("\n") == 1, err
+    assert "Traceback" not in err
+    for fragment in fragments:
+        assert fragment in err, err
+
+
+def test_missing_probability_folder(npy_data, tmp_path, capsys):
+    root, _ = npy_data
+    status, _, err = _run(_calibrate_argv(root, **{"--probs": tmp_path / "nowhere"}), capsys)
+    _assert_one_line_error(status, err, "--probs", "does not exist")
+
+
+def test_missing_label_folder(npy_data, tmp_path, capsys):
+    root, _ = npy_data
+    status, _, err = _run(_calibrate_argv(root, **{"--labels": tmp_path / "nowhere"}), capsys)
+    _assert_one_line_error(status, err, "--labels", "does not exist")
+
+
+def test_mismatched_scan_ids_are_named(npy_data, tmp_path, capsys):
+    root, scans = npy_data
+    (tmp_path / "labels").mkdir()
+    for scan_id, _, labels in scans[1:]:
+        np.save(tmp_path / "labels" / f"{scan_id}.npy", labels)
+    np.save(tmp_path / "labels" / "999999.npy", scans[0][2])
+    status, _, err = _run(_calibrate_argv(root, **{"--labels": tmp_path / "labels"}), capsys)
+    _assert_one_line_error(status, err, "without a label file ['000000']",
+                           "without a probability file ['999999']")
+
+
+@pytest.mark.parametrize("alpha", ["1.5", "0", "abc"])
+def test_bad_alpha(npy_data, capsys, alpha):
+    root, _ = npy_data
+    status, _, err = _run(_calibrate_argv(root, **{"--alpha": alpha}), capsys)
+    _assert_one_line_error(status, err, "--alpha")
+
+
+def test_bad_lambda(npy_data, capsys):
+    root, _ = npy_data
+    argv = _calibrate_argv(root, **{"--alpha": None, "--lambda": "1.2"})
+    status, _, err = _run(argv, capsys)
+    _assert_one_line_error(status, err, "--lambda", "1.2")
+
+
+def test_bad_occupied_alpha(npy_data, capsys):
+    root, _ = npy_data
+    argv = _calibrate_argv(root, **{"--method": "hcp", "--rare-classes": "4",
+                                    "--occupied-alpha": "half"})
+    status, _, err = _run(argv, capsys)
+    _assert_one_line_error(status, err, "--occupied-alpha")
+
+
+def test_hcp_needs_rare_classes(npy_data, capsys):
+    root, _ = npy_data
+    status, _, err = _run(_calibrate_argv(root, **{"--method": "hcp"}), capsys)
+    _assert_one_line_error(status, err, "--rare-classes", "required")
+
+
+def test_hcp_options_rejected_for_other_methods(npy_data, capsys):
+    root, _ = npy_data
+    status, _, err = _run(_calibrate_argv(root, **{"--rare-classes": "4"}), capsys)
+    _assert_one_line_error(status, err, "--rare-classes", "only applies to --method hcp")
+
+
+def test_unknown_rare_class_name(npy_data, capsys):
+    root, _ = npy_data
+    argv = _calibrate_argv(root, **{"--method": "hcp", "--rare-classes": "person"})
+    status, _, err = _run(argv, capsys)
+    _assert_one_line_error(status, err, "'person' is not a class")
+
+
+def test_unknown_format(npy_data, capsys):
+    root, _ = npy_data
+    status, _, err = _run(_calibrate_argv(root, **{"--format": "waymo"}), capsys)
+    _assert_one_line_error(status, err, "--format", "waymo")
+
+
+def test_wrong_label_shape(npy_data, tmp_path, capsys):
+    root, scans = npy_data
+    (tmp_path / "labels").mkdir()
+    for scan_id, _, labels in scans:
+        np.save(tmp_path / "labels" / f"{scan_id}.npy", labels)
+    np.save(tmp_path / "labels" / "000003.npy", scans[3][2][:, :, :3])
+    status, _, err = _run(_calibrate_argv(root, **{"--labels": tmp_path / "labels"}), capsys)
+    _assert_one_line_error(status, err, "scan 000003", "(8, 8, 4)", "(8, 8, 3)")
+
+
+def test_label_out_of_range(npy_data, tmp_path, capsys):
+    root, scans = npy_data
+    (tmp_path / "labels").mkdir()
+    for scan_id, _, labels in scans:
+        np.save(tmp_path / "labels" / f"{scan_id}.npy", labels)
+    bad = scans[2][2].copy()
+    bad[1, 2, 3] = 9
+    np.save(tmp_path / "labels" / "000002.npy", bad)
+    status, _, err = _run(_calibrate_argv(root, **{"--labels": tmp_path / "labels"}), capsys)
+    _assert_one_line_error(status, err, "scan 2", "9")
+
+
+def test_predict_with_wrong_class_count(npy_data, tmp_path, capsys):
+    root, _ = npy_data
+    calib = tmp_path / "c.json"
+    P = np.full((4, 3), 1 / 3)
+    calib.write_text(hcp.SplitConformalClassifier(alpha=0.5).fit(P, [0, 1, 2, 0]).to_json())
+    status, _, err = _run(["predict", "--calibration", calib, "--probs", root / "probs",
+                           "--format", "npy", "--out", tmp_path / "sets", "--quiet"], capsys)
+    _assert_one_line_error(status, err, "scan 000000", "has 6 classes")
+
+
+def test_missing_calibration_file(npy_data, tmp_path, capsys):
+    root, _ = npy_data
+    status, _, err = _run(["predict", "--calibration", tmp_path / "none.json", "--probs",
+                           root / "probs", "--format", "npy", "--out", tmp_path], capsys)
+    _assert_one_line_error(status, err, "--calibration", "does not exist")
+
+
+def test_verbose_shows_the_traceback(npy_data, tmp_path):
+    root, _ = npy_data
+    argv = _calibrate_argv(root, **{"--probs": tmp_path / "nowhere"}) + ["--verbose"]
+    with pytest.raises(Exception, match="does not exist"):
+        main([str(a) for a in argv])
