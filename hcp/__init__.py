@@ -4,6 +4,7 @@ The core (this package's top-level modules) needs numpy, scipy, scikit-learn and
 ``hcp.occ`` adds voxel grids and datasets, ``hcp.depth_up`` the Depth-UP torch modules.
 """
 
+from hcp import alpha, metrics, scores, streaming, tradeoff
 from hcp._base import load_json
 from hcp.class_conditional import ClassConditionalConformalClassifier
 from hcp.hierarchical import HierarchicalConformalClassifier
@@ -20,4 +21,9 @@ __all__ = [
     "conformal_rank",
     "class_conditional_quantiles",
     "load_json",
+    "alpha",
+    "metrics",
+    "scores",
+    "streaming",
+    "tradeoff",
 ]

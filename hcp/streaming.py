@@ -135,14 +135,17 @@ def _histogram(selection: _RadixSelection, keys, groups) -> np.ndarray:
 
 
 def _run_stage(stage: CalibrationStage, chunks, n_classes, check: bool, max_candidates: int,
-               progress) -> None:
+               progress) -> int:
+    """Run one stage over the chunks; returns the number of rows seen."""
     n_groups = stage.n_groups
     selection = _RadixSelection(n_groups)
     counts = np.zeros(n_groups, dtype=np.int64)
     tally = np.zeros(stage.tally_size, dtype=np.int64) if stage.tally_size else None
     histogram = np.zeros(n_groups * _DIGITS, dtype=np.int64)
     selection.active[:] = True  # histogram every group in the first pass; ranks come after
+    n_rows = 0
     for probabilities, labels in _validated_chunks(chunks, n_classes, check):
+        n_rows += probabilities.shape[0]
         scores, groups, chunk_tally = stage.score_rows(probabilities, labels)
         if groups is None:
             groups = np.zeros(scores.shape[0], dtype=np.int64)
@@ -177,6 +180,7 @@ def _run_stage(stage: CalibrationStage, chunks, n_classes, check: bool, max_cand
         else:
             selection.narrow(histogram.reshape(n_groups, _DIGITS))
     stage.finish(selection.result, counts, tally)
+    return n_rows
 
 
 def fit_streaming(model: Any, chunks: Iterable, *, max_candidates: int = 4_000_000,
@@ -215,19 +219,13 @@ def fit_streaming(model: Any, chunks: Iterable, *, max_candidates: int = 4_000_0
     if max_candidates < 1:
         raise ValueError(f"max_candidates: must be >= 1, got {max_candidates}")
     _check_reiterable(chunks, "chunks")
-    n_classes, n_rows = None, 0
-    for index, (probabilities, _) in enumerate(_validated_chunks(chunks, None, False)):
-        n_classes = probabilities.shape[1] if n_classes is None else n_classes
-        if probabilities.shape[1] != n_classes:
-            raise ValueError(
-                f"chunk {index} probabilities: has {probabilities.shape[1]} classes, "
-                f"chunk 0 has {n_classes}"
-            )
-        n_rows += probabilities.shape[0]
-    if n_classes is None:
+    # Peek at one chunk for K; the rows are counted during the first pass of the first stage.
+    first = next(iter(_validated_chunks(chunks, None, False)), None)
+    if first is None:
         raise ValueError("chunks: no chunks to calibrate on")
+    n_classes = first[0].shape[1]
+    del first
     model._start_fit(n_classes)
-    model.n_calibration_ = n_rows
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -240,7 +238,9 @@ def fit_streaming(model: Any, chunks: Iterable, *, max_candidates: int = 4_000_0
 
     try:
         for index, stage in enumerate(model._stages(n_classes)):
-            _run_stage(stage, chunks, n_classes, index == 0, max_candidates, tick)
+            rows = _run_stage(stage, chunks, n_classes, index == 0, max_candidates, tick)
+            if index == 0:
+                model.n_calibration_ = rows
     finally:
         if bar is not None:
             bar.close()
