@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+import shlex
 import subprocess
 import sys
 import types
@@ -17,7 +19,7 @@ from hcp import metrics
 from hcp.alpha import marginal_alpha, scaled_error_alpha
 from hcp.cli import main, sidecar_path
 from hcp.occ import SSCMetrics, grid_to_rows, unpack_sets
-from hcp.occ.datasets import semantickitti
+from hcp.occ.datasets import nuscenes, semantickitti
 from hcp.occ.datasets.model_outputs import read_probabilities
 
 K = 6
@@ -435,3 +437,62 @@ def test_verbose_shows_the_traceback(npy_data, tmp_path):
     argv = _calibrate_argv(root, **{"--probs": tmp_path / "nowhere"}) + ["--verbose"]
     with pytest.raises(Exception, match="does not exist"):
         main([str(a) for a in argv])
+
+
+def test_nuscenes_layout_pairs_scene_token_ids(tmp_path, capsys):
+    """Occ3D: labels at <scene>/<token>/labels.npz, probabilities at <scene>/<token>.npy;
+    the empty class defaults to 17 and the camera mask turns unseen voxels into ignore."""
+    rng = np.random.default_rng(5)
+    n_classes = nuscenes.N_CLASSES
+    class_p = np.full(n_classes, 0.3 / (n_classes - 1))
+    class_p[nuscenes.EMPTY_CLASS] = 0.7
+    rows, labels_kept = [], []
+    for scene, token in (("scene-0001", "a1"), ("scene-0002", "b2")):
+        probs, semantics = _synthetic_scan(rng, n_classes, nuscenes.GRID_SHAPE, class_p,
+                                           dtype=np.float16)
+        semantics[semantics == 255] = nuscenes.EMPTY_CLASS
+        camera = np.zeros(nuscenes.GRID_SHAPE, dtype=bool)
+        camera[:40, :40, :4] = True
+        (tmp_path / "probs" / scene).mkdir(parents=True)
+        (tmp_path / "gts" / scene / token).mkdir(parents=True)
+        np.save(tmp_path / "probs" / scene / f"{token}.npy", probs)
+        nuscenes.write_labels(tmp_path / "gts" / scene / token / "labels.npz", semantics,
+                              np.ones_like(camera), camera)
+        part = grid_to_rows(probs, np.where(camera, semantics, 255))
+        rows.append(part.rows)
+        labels_kept.append(part.labels)
+    calib = tmp_path / "occ3d.json"
+    status, _, err = _run(["calibrate", "--probs", tmp_path / "probs", "--labels",
+                           tmp_path / "gts", "--format", "nuscenes", "--method", "hcp",
+                           "--alpha", "0.2", "--rare-classes", "pedestrian",
+                           "--out", calib, "--quiet"], capsys)
+    assert status == 0, err
+    reference = hcp.HierarchicalConformalClassifier(
+        alpha=0.2, rare_classes=[7], occupied_alpha="even", empty_class=17,
+    ).fit(np.concatenate(rows), np.concatenate(labels_kept))
+    assert json.loads(calib.read_text()) == json.loads(reference.to_json())
+    status, _, err = _run(["predict", "--calibration", calib, "--probs", tmp_path / "probs",
+                           "--out", tmp_path / "sets", "--quiet"], capsys)
+    assert status == 0, err
+    assert (tmp_path / "sets" / "scene-0002" / "b2_occupied.npy").is_file()
+
+
+GUIDE = Path(__file__).resolve().parents[1] / "docs" / "occupancy_guide.md"
+
+
+def test_occupancy_guide_runs(tmp_path, monkeypatch, capsys):
+    """The guide's python and bash blocks, in order: commands through main(), code exec'd."""
+    monkeypatch.chdir(tmp_path)
+    blocks = re.findall(r"```(python|bash)\n(.*?)```", GUIDE.read_text(), flags=re.S)
+    assert [kind for kind, _ in blocks].count("bash") >= 3
+    namespace: dict = {}
+    for kind, text in blocks:
+        if kind == "python":
+            exec(compile(text, str(GUIDE), "exec"), namespace)
+            continue
+        for command in text.replace("\\\n", " ").splitlines():
+            words = shlex.split(command)
+            assert words[0] == "hcp", command
+            assert main(words[1:]) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert "hcp  CovGap" in out and "rare-class occupied alpha" in out
