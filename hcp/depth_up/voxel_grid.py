@@ -117,10 +117,14 @@ class _OtherAxis:
 
     start: Tensor  # a_k, 0-d (the camera centre is shared by the rays of a frame)
     slope: Tensor  # b_k
-    plane_shift: Tensor  # u_k - a_k, with u_k = 1 if the ray moves up axis k (or b_k = 0)
-    inverse_slope: Tensor  # 1 / b_k (inf where b_k == 0)
+    inverse_slope: Tensor  # 1 / b_k (+inf where b_k == 0)
+    plane_shift: Tensor  # u_k - a_k: the plane after voxel v is v + u_k (u_k = 1 moving up)
+    direction: Tensor  # s_k = +1 if the ray moves up axis k (or b_k == 0), else -1
+    lift: Tensor  # (s_k - 1) / 2
+    low: Tensor  # the ray's voxel indices along k within its window: low .. high
+    high: Tensor
+    first: bool  # axis k comes before the pass' axis: it wins exact ties
     stride: int
-    top: int
 
 
 @dataclass
@@ -129,7 +133,10 @@ class _Pass:
 
     rows: Tensor  # positions of these rays in the plan's ray arrays
     active: list[int]  # active[j]: how many (leading) rays have a j-th crossing
-    first: Tensor  # A_i: camera depth of the first crossing
+    start: Tensor  # a_i, 0-d
+    first_plane: Tensor  # P_i: the plane of the first crossing (an integer, as a float)
+    plane_step: Tensor  # s_i: the j-th crossing is of plane P_i + s_i j
+    inverse_slope: Tensor  # 1 / b_i
     spacing: Tensor  # D_i
     base_index: Tensor  # flat voxel index after the first crossing, other axes left out
     index_step: Tensor  # s_i * stride_i
@@ -205,9 +212,11 @@ def _plan(
     first_voxel = torch.addcmul(start, slope, z_start).floor_().clamp_min_(0)
     torch.minimum(first_voxel, top, out=first_voxel)
     last_voxel = torch.addcmul(start, slope, z_end).floor_().clamp_min_(0)
-    crossings = torch.minimum(last_voxel, top, out=last_voxel).sub_(first_voxel).abs_()
+    torch.minimum(last_voxel, top, out=last_voxel)
+    crossings = (last_voxel - first_voxel).abs_()
     upward = slope >= 0
-    first_crossing = (first_voxel - start).add_(upward.to(dtype)).mul_(inverse_slope)
+    first_plane = first_voxel + upward.to(dtype)
+    first_crossing = (first_plane - start).mul_(inverse_slope)
     direction = upward.to(index_dtype).mul_(2).sub_(1)
 
     frame_base = frame * camera.n_cells
@@ -243,23 +252,35 @@ def _plan(
             if k == axis:
                 continue
             other_slope = pick(slope[k])
+            other_inverse = (other_slope + 0.0).reciprocal_()  # bitwise as in pass k
+            other_up = other_slope >= 0
+            other_direction = torch.where(other_up, 1.0, -1.0).to(dtype)
+            ends = pick(first_voxel[k]), pick(last_voxel[k])
             others.append(
                 _OtherAxis(
                     start=start[k, 0],
                     slope=other_slope,
-                    plane_shift=(other_slope >= 0).to(dtype).sub_(start[k, 0]),
-                    inverse_slope=(other_slope + 0.0).reciprocal_(),
+                    inverse_slope=other_inverse,
+                    plane_shift=other_up.to(dtype).sub_(start[k, 0]),
+                    direction=other_direction,
+                    lift=(other_direction - 1).mul_(0.5),
+                    low=torch.minimum(*ends),
+                    high=torch.maximum(*ends),
+                    first=k < axis,
                     stride=camera.strides[k],
-                    top=camera.grid_shape[k] - 1,
                 )
             )
+        own_inverse = pick(inverse_slope[axis])
         index_step = pick(direction[axis]).mul_(camera.strides[axis])
         passes.append(
             _Pass(
                 rows=order,
                 active=active,
-                first=pick(first_crossing[axis]),
-                spacing=pick(inverse_slope[axis]).abs_(),
+                start=start[axis, 0],
+                first_plane=pick(first_plane[axis]),
+                plane_step=torch.where(own_inverse >= 0, 1.0, -1.0).to(dtype),
+                inverse_slope=own_inverse,
+                spacing=own_inverse.abs(),
                 base_index=pick(voxel_offset[axis]).add_(index_step).add_(frame_base),
                 index_step=index_step,
                 others=others,
@@ -297,6 +318,9 @@ class _Workspace:
     z: Tensor
     end: Tensor
     voxel: Tensor
+    plane_depth: Tensor
+    behind: Tensor  # 1.0 where a plane is not crossed yet
+    flag: Tensor  # bool scratch
     index: Tensor  # index dtype
     index_long: Tensor
 
@@ -307,6 +331,9 @@ class _Workspace:
             z=like.new_empty(size),
             end=like.new_empty(size),
             voxel=like.new_empty(size),
+            plane_depth=like.new_empty(size),
+            behind=like.new_empty(size),
+            flag=like.new_empty(size, dtype=torch.bool),
             index=like.new_empty(size, dtype=index_dtype),
             index_long=like.new_empty(size, dtype=long_dtype),
         )
@@ -332,19 +359,38 @@ def _column(
     ``for_gradient``) whether the end is the window end ``z_1``. Without ``for_gradient`` an
     end can fall a rounding error before its start; the mass is then clamped to 0 instead.
     With ``work`` the results are views into its buffers, valid until the next call.
+
+    Which planes of another axis k the ray has crossed at depth z is decided by comparing z
+    with the depth ``(m - a_k) / b_k`` of the plane m nearest to ``q_k(z)``, computed exactly
+    as pass k computes its own crossings, ties going to the lower axis; planes at or before
+    the window start count as crossed, those at or after its end as not (the clamp to the
+    ray's voxel range). All passes thus agree on one order of all crossings, even where
+    crossings coincide or lie within rounding of each other, and no stretch of a ray is
+    counted twice or skipped.
     """
     n = rays.stop - rays.start
     if work is None:
-        work = _Workspace.new(step.first, n, step.base_index.dtype, torch.int64)
-    z = torch.add(step.first[rays], step.spacing[rays], alpha=j, out=work.z[:n])
+        work = _Workspace.new(step.spacing, n, step.base_index.dtype, torch.int64)
+    # z = (p - a_i) / b_i for the plane p = P_i + s_i j, the same expression other passes use
+    z = torch.add(step.first_plane[rays], step.plane_step[rays], alpha=j, out=work.z[:n])
+    z.sub_(step.start).mul_(step.inverse_slope[rays])
     end = torch.add(z, step.spacing[rays], out=work.end[:n])
     index = torch.add(step.base_index[rays], step.index_step[rays], alpha=j, out=work.index[:n])
-    voxel = work.voxel[:n]
+    voxel, plane_depth, behind = work.voxel[:n], work.plane_depth[:n], work.behind[:n]
     for other in step.others:
-        torch.addcmul(other.start, other.slope[rays], z, out=voxel).floor_().clamp_(0, other.top)
+        torch.addcmul(other.start, other.slope[rays], z, out=voxel).round_()  # nearest plane m
+        torch.sub(voxel, other.start, out=plane_depth).mul_(other.inverse_slope[rays])
+        # not crossed yet: plane m lies beyond z, or at z if axis k loses ties;
+        # b_k = 0 with the ray inside plane m gives NaN, which counts as crossed (floor)
+        compare = torch.gt if other.first else torch.ge
+        behind.copy_(compare(plane_depth, z, out=work.flag[:n]))
+        # voxel index: m (crossed, moving up), m - 1 (not crossed, up), m - 1 / m (down)
+        voxel.add_(other.lift[rays]).addcmul_(other.direction[rays], behind, value=-1)
+        torch.clamp(voxel, other.low[rays], other.high[rays], out=voxel)
         index.add_(voxel, alpha=other.stride)
-        next_crossing = voxel.add_(other.plane_shift[rays]).mul_(other.inverse_slope[rays])
-        torch.minimum(end, next_crossing, out=end)
+        # next crossing of axis k: the plane after that voxel
+        torch.add(voxel, other.plane_shift[rays], out=plane_depth).mul_(other.inverse_slope[rays])
+        torch.minimum(end, plane_depth, out=end)
     window_end = step.window_end[rays]
     at_window_end = None
     if for_gradient:

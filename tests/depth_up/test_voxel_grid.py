@@ -138,6 +138,47 @@ def test_equals_exact_reference_for_any_scene_and_truncation(seed, truncate):
                                rtol=0, atol=1e-10)
 
 
+def test_axis_aligned_rays_and_rays_on_voxel_planes():
+    # identity pose, integer principal point: column 2 and row 1 have rays with b_x = 0 or
+    # b_y = 0, and those rays run exactly on the planes x = 1 m and y = 0.5 m between voxels
+    rng = np.random.default_rng(13)
+    mean = rng.uniform(0.5, 3.5, (3, 5))
+    sigma = rng.uniform(0.05, 0.8, (3, 5))
+    camera = ((2.0, 2.0, 2.0, 1.0), np.eye(4), (-1.0, -0.5, -0.25), 0.5, (4, 3, 9))
+    expected = exact_reference(mean, sigma, *camera)
+    assert expected.sum() > 2
+    np.testing.assert_allclose(_pgc(mean, sigma, *camera).numpy(), expected, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rays_are_tiled_without_overlaps_or_gaps(dtype):
+    # camera on a voxel corner, axes aligned, square pixels: many rays cross two or three
+    # planes at exactly the same depth (and, in float32, many more within rounding)
+    height, width = 40, 60
+    depth = torch.linspace(1.0, 9.0, height * width, dtype=dtype).reshape(height, width)
+    sigma = torch.full_like(depth, 0.6)
+    pose = torch.eye(4, dtype=dtype)
+    arguments = ((20.0, 20.0, 30.0, 20.0), pose, (-3.0, -2.0, 0.0), 0.25, (24, 16, 48))
+    crossings = ray_voxel_crossings(depth, sigma, *arguments)
+    rays = height * width
+    covered = torch.zeros(rays, dtype=torch.float64).index_add_(
+        0, crossings.ray, (crossings.z_end - crossings.z_start).double()
+    )
+    first = torch.full((rays,), math.inf, dtype=torch.float64).scatter_reduce_(
+        0, crossings.ray, crossings.z_start.double(), "amin"
+    )
+    last = torch.full((rays,), -math.inf, dtype=torch.float64).scatter_reduce_(
+        0, crossings.ray, crossings.z_end.double(), "amax"
+    )
+    hit = torch.isfinite(first)
+    assert int(hit.sum()) > rays // 2
+    tolerance = 1e-4 if dtype == torch.float32 else 1e-12
+    assert float((covered[hit] - (last - first)[hit]).abs().max()) < tolerance
+    mass = torch.zeros(rays, dtype=torch.float64)
+    mass.index_add_(0, crossings.ray, crossings.mass.double())
+    assert float(mass.max()) <= 1.0 - truncation_error_bound(4.0) + 10 * tolerance
+
+
 def test_equals_dense_sampling_of_the_gaussian():
     mean, sigma, *camera = random_scene(11, height=3, width=4, sigma_range=(0.1, 0.8))
     expected = sampled_reference(mean, sigma, *camera)
