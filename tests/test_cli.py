@@ -425,6 +425,32 @@ def test_predict_with_wrong_class_count(npy_data, tmp_path, capsys):
     _assert_one_line_error(status, err, "scan 000000", "has 6 classes")
 
 
+def test_calibration_without_sidecar_needs_format(npy_data, tmp_path, capsys):
+    root, _ = npy_data
+    calib = tmp_path / "c.json"
+    calib.write_text(hcp.SplitConformalClassifier(alpha=0.5).fit(np.eye(6), range(6)).to_json())
+    status, _, err = _run(["predict", "--calibration", calib, "--probs", root / "probs",
+                           "--out", tmp_path / "sets", "--quiet"], capsys)
+    _assert_one_line_error(status, err, "--format: required")
+
+
+def test_evaluate_without_sidecar_uses_the_model_alpha(npy_data, tmp_path, capsys):
+    """A calibration made in Python (no sidecar): targets are the model's own α."""
+    root, scans = npy_data
+    P, y = _all_rows(scans)
+    model = hcp.ClassConditionalConformalClassifier(alpha=np.linspace(0.05, 0.3, K)).fit(P, y)
+    calib = tmp_path / "python.json"
+    calib.write_text(model.to_json())
+    out_json = tmp_path / "eval.json"
+    status, _, err = _run(["evaluate", "--calibration", calib, "--probs", root / "probs",
+                           "--labels", root / "labels", "--format", "npy", "--json", out_json,
+                           "--quiet"], capsys)
+    assert status == 0, err
+    summary = json.loads(out_json.read_text())["summary"]
+    assert summary["coverage_gap"] == metrics.coverage_gap(model.predict_set(P), y,
+                                                           model.alpha_, 0)
+
+
 def test_missing_calibration_file(npy_data, tmp_path, capsys):
     root, _ = npy_data
     status, _, err = _run(["predict", "--calibration", tmp_path / "none.json", "--probs",
@@ -480,6 +506,7 @@ def test_nuscenes_layout_pairs_scene_token_ids(tmp_path, capsys):
 GUIDE = Path(__file__).resolve().parents[1] / "docs" / "occupancy_guide.md"
 
 
+@pytest.mark.filterwarnings("ignore:class .* is unattainable:UserWarning")
 def test_occupancy_guide_runs(tmp_path, monkeypatch, capsys):
     """The guide's python and bash blocks, in order: commands through main(), code exec'd."""
     monkeypatch.chdir(tmp_path)
@@ -495,4 +522,9 @@ def test_occupancy_guide_runs(tmp_path, monkeypatch, capsys):
             assert words[0] == "hcp", command
             assert main(words[1:]) == 0, capsys.readouterr().err
     out = capsys.readouterr().out
-    assert "hcp  CovGap" in out and "rare-class occupied alpha" in out
+    assert "rare-class occupied alpha" in out
+    # The numbers the guide quotes.
+    for line in ("scp  CovGap 0.297  AvgSize 0.331", "cccp CovGap 0.025  AvgSize 0.475",
+                 "hcp  CovGap 0.033  AvgSize 3.603"):
+        assert line in out
+        assert " ".join(line.split()) in " ".join(GUIDE.read_text().split())
