@@ -1,22 +1,27 @@
 # One command each: `make test` runs the tests, `make demo` runs the end-to-end demo.
 # Both create .venv on first use. torch==2.13.0 (CPU) is installed first so nothing can
-# pull a CUDA build; peers (MAPIE, crepes, TorchCP) go in too so cross-checks run.
+# pull a CUDA build; MAPIE and crepes go in too so the cross-checks run (TorchCP: make bench).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+PEERS := $(VENV)/.peers
 
-.PHONY: venv test lint bench demo clean
+.PHONY: venv test lint bench bench-all demo clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
 	$(PY) -m pip install -q -c constraints.txt -e '.[torch,dev,bench]'
-	# TorchCP: --no-deps, else it pulls a CUDA torch; its import needs these two.
+	touch $(STAMP)
+
+# TorchCP (benchmark peer only): --no-deps, else it pulls a CUDA torch; its package import
+# needs transformers and torch-geometric (and torchsort, stood in by the benchmark).
+$(PEERS): $(STAMP)
 	$(PY) -m pip install -q -c constraints.txt --no-deps torchcp==1.2.1
 	$(PY) -m pip install -q -c constraints.txt transformers torch-geometric
-	touch $(STAMP)
+	touch $(PEERS)
 
 venv: $(STAMP)
 
@@ -26,8 +31,13 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check hcp tests benchmarks
 
-bench: $(STAMP)
+bench: $(PEERS)
 	$(PY) benchmarks/bench_core.py
+
+bench-all: $(PEERS)
+	$(PY) benchmarks/bench_core.py
+	$(PY) benchmarks/bench_pgc.py
+	$(PY) benchmarks/bench_stream.py
 
 demo: $(STAMP)
 	$(VENV)/bin/hcp demo --out demo_out
