@@ -474,11 +474,17 @@ def test_nuscenes_layout_pairs_scene_token_ids(tmp_path, capsys):
     class_p[nuscenes.EMPTY_CLASS] = 0.7
     rows, labels_kept = [], []
     for scene, token in (("scene-0001", "a1"), ("scene-0002", "b2")):
-        probs, semantics = _synthetic_scan(rng, n_classes, nuscenes.GRID_SHAPE, class_p,
-                                           dtype=np.float16)
-        semantics[semantics == 255] = nuscenes.EMPTY_CLASS
+        block = (slice(0, 40), slice(0, 40), slice(0, 4))
+        small_probs, small_semantics = _synthetic_scan(rng, n_classes, (40, 40, 4), class_p,
+                                                       dtype=np.float16)
+        probs = np.zeros((n_classes, *nuscenes.GRID_SHAPE), dtype=np.float16)
+        probs[nuscenes.EMPTY_CLASS] = 1.0
+        probs[(slice(None), *block)] = small_probs
+        semantics = np.full(nuscenes.GRID_SHAPE, nuscenes.EMPTY_CLASS, dtype=np.uint8)
+        semantics[block] = np.where(small_semantics == 255, nuscenes.EMPTY_CLASS,
+                                    small_semantics)
         camera = np.zeros(nuscenes.GRID_SHAPE, dtype=bool)
-        camera[:40, :40, :4] = True
+        camera[block] = True
         (tmp_path / "probs" / scene).mkdir(parents=True)
         (tmp_path / "gts" / scene / token).mkdir(parents=True)
         np.save(tmp_path / "probs" / scene / f"{token}.npy", probs)
