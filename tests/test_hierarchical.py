@@ -7,6 +7,10 @@ from rowdata import make_rows
 
 from hcp import HierarchicalConformalClassifier, load_json
 
+# Several fits below use targets that some non-rare classes cannot reach through the gate;
+# the warning is tested on its own in test_unattainable_target_warns_and_keeps_every_...
+pytestmark = pytest.mark.filterwarnings("ignore:class .* is unattainable:UserWarning")
+
 
 def slow_kl(row, background, eps):
     total = 0.0
