@@ -10,15 +10,16 @@ planes ``q_i = integer`` of axis ``i`` are an arithmetic progression in ``z``:
 
 Traversal by arithmetic: every ray segment inside one voxel starts either at the window start
 ``z_0`` or at a crossing ``(i, j)``. The segment that starts at crossing ``(i, j)`` lies in the
-voxel whose axis-``i`` index is ``v0_i + s_i (j + 1)`` and whose other indices are
-``floor(q_k(z_i(j)))``; it ends at the nearest of: the next crossing of axis ``i``
-(``z_i(j) + D_i``), the next crossing of each other axis after ``z_i(j)`` (a closed form in
-``floor(q_k)``), and the window end ``z_1``. So the merged, ordered sequence of crossings of
-all three axes never has to be sorted: every segment is enumerated by its ``(axis, j)`` and
-finds its end by counting. Rays are processed in columns ``j`` (a loop over the crossing number,
-at most ``(window length) / (voxel size)`` iterations), each column vectorized over all rays
-that have a ``j``-th crossing; sorting rays by their number of crossings once per axis makes
-those rays a prefix, so no per-column gather is needed.
+voxel whose axis-``i`` index is ``v0_i + s_i (j + 1)`` and whose other indices follow from
+which planes of those axes lie before ``z_i(j)`` (decided exactly, see :func:`_column`); it
+ends at the nearest of: the next crossing of axis ``i`` (``z_i(j) + D_i``), the next crossing
+of each other axis (a closed form in its voxel index), and the window end ``z_1``. So the
+merged, ordered sequence of crossings of all three axes never has to be sorted: every
+segment is enumerated by its ``(axis, j)`` and finds its voxel and end by counting. Rays are
+processed in columns ``j`` (a loop over the crossing number, at most ``(window length) /
+(voxel size)`` iterations), each column vectorized over all rays that have a ``j``-th
+crossing; sorting rays by their number of crossings once per axis makes those rays a prefix,
+so no per-column gather is needed.
 """
 
 from __future__ import annotations
