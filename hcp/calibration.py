@@ -95,5 +95,5 @@ def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray, name: str 
         scores, groups, tally = _concatenate(parts, stage.n_groups, stage.tally_size)
         counts = group_counts(groups, scores.shape[0], stage.n_groups)
         ranks = stage.ranks(counts, tally)
-        thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups)
+        thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups, counts)
         stage.finish(thresholds, counts, tally)

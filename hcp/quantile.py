@@ -119,7 +119,11 @@ def _group_dtype(n_groups: int) -> type:
 
 
 def kth_smallest_by_group(
-    scores: np.ndarray, groups: np.ndarray | None, ranks: np.ndarray, n_groups: int
+    scores: np.ndarray,
+    groups: np.ndarray | None,
+    ranks: np.ndarray,
+    n_groups: int,
+    counts: np.ndarray | None = None,
 ) -> np.ndarray:
     """k-th smallest score within each group, in one grouping pass.
 
@@ -135,6 +139,8 @@ def kth_smallest_by_group(
         gives NaN (the group is not calibrated).
     n_groups : int
         Number of groups.
+    counts : (n_groups,) int, optional
+        Rows per group, if the caller has already counted them.
 
     Returns
     -------
@@ -158,7 +164,8 @@ def kth_smallest_by_group(
         used = groups >= 0
         if not used.all():
             scores, groups = scores[used], groups[used]
-        counts = np.bincount(groups, minlength=n_groups)[:n_groups]
+        if counts is None:
+            counts = np.bincount(groups, minlength=n_groups)[:n_groups]
     result[ranks > counts] = np.inf
     wanted = np.flatnonzero((ranks >= 1) & (ranks <= counts))
     if wanted.size == 0:
