@@ -118,7 +118,7 @@ class _OtherAxis:
 
     start: Tensor  # a_k, 0-d (the camera centre is shared by the rays of a frame)
     slope: Tensor  # b_k
-    inverse_slope: Tensor  # 1 / b_k (+inf where b_k == 0)
+    inverse_slope: Tensor  # 1 / b_k (huge where b_k == 0)
     plane_shift: Tensor  # u_k - a_k: the plane after voxel v is v + u_k (u_k = 1 moving up)
     direction: Tensor  # s_k = +1 if the ray moves up axis k (or b_k == 0), else -1
     lift: Tensor  # (s_k - 1) / 2
@@ -167,6 +167,16 @@ class _Plan:
     passes: list[_Pass]
 
 
+def _inverse_slope(slope: Tensor) -> Tensor:
+    """``1 / b``, with ``b = ±0`` (and overflow) mapped to a huge finite number.
+
+    A finite stand-in for infinity keeps ``(m - a) / b`` free of ``0 * inf = NaN`` for rays
+    that lie inside a plane; every depth it produces is far beyond any window.
+    """
+    huge = torch.finfo(slope.dtype).max / 8
+    return (slope + 0.0).reciprocal_().clamp_(-huge, huge)  # + 0.0 turns -0 into +0
+
+
 def _index_dtype(dtype: torch.dtype, n_indices: int) -> torch.dtype:
     """Float dtype in which flat voxel indices below ``n_indices`` are exact integers."""
     exact_up_to = {torch.float32: 2**24, torch.float64: 2**53}[dtype]
@@ -187,7 +197,7 @@ def _plan(
 
     # Window: [d - k sigma, d + k sigma] ∩ {z >= 0} ∩ the grid box.
     cells = torch.tensor(camera.grid_shape, dtype=dtype, device=device)[:, None]
-    inverse_slope = (slope + 0.0).reciprocal_()  # +0.0 turns -0 into +0: 1 / b = +inf
+    inverse_slope = _inverse_slope(slope)
     flat = slope == 0
     at_low = -start * inverse_slope
     at_high = (cells - start) * inverse_slope
@@ -253,7 +263,7 @@ def _plan(
             if k == axis:
                 continue
             other_slope = pick(slope[k])
-            other_inverse = (other_slope + 0.0).reciprocal_()  # bitwise as in pass k
+            other_inverse = _inverse_slope(other_slope)  # bitwise as in pass k
             other_up = other_slope >= 0
             other_direction = torch.where(other_up, 1.0, -1.0).to(dtype)
             ends = pick(first_voxel[k]), pick(last_voxel[k])
@@ -321,7 +331,6 @@ class _Workspace:
     voxel: Tensor
     plane_depth: Tensor
     behind: Tensor  # 1.0 where a plane is not crossed yet
-    flag: Tensor  # bool scratch
     index: Tensor  # index dtype
     index_long: Tensor
 
@@ -334,7 +343,6 @@ class _Workspace:
             voxel=like.new_empty(size),
             plane_depth=like.new_empty(size),
             behind=like.new_empty(size),
-            flag=like.new_empty(size, dtype=torch.bool),
             index=like.new_empty(size, dtype=index_dtype),
             index_long=like.new_empty(size, dtype=long_dtype),
         )
@@ -381,10 +389,13 @@ def _column(
     for other in step.others:
         torch.addcmul(other.start, other.slope[rays], z, out=voxel).round_()  # nearest plane m
         torch.sub(voxel, other.start, out=plane_depth).mul_(other.inverse_slope[rays])
-        # not crossed yet: plane m lies beyond z, or at z if axis k loses ties;
-        # b_k = 0 with the ray inside plane m gives NaN, which counts as crossed (floor)
-        compare = torch.gt if other.first else torch.ge
-        behind.copy_(compare(plane_depth, z, out=work.flag[:n]))
+        # 1.0 if plane m is not crossed yet: it lies beyond z, or at z if axis k loses ties
+        # (sign arithmetic: comparisons to bool and back cost more than the rest)
+        torch.sub(plane_depth, z, out=behind).sign_()
+        if other.first:
+            behind.clamp_min_(0)
+        else:
+            behind.add_(1).clamp_max_(1)
         # voxel index: m (crossed, moving up), m - 1 (not crossed, up), m - 1 / m (down)
         voxel.add_(other.lift[rays]).addcmul_(other.direction[rays], behind, value=-1)
         torch.clamp(voxel, other.low[rays], other.high[rays], out=voxel)
