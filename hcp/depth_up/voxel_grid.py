@@ -51,9 +51,9 @@ __all__ = [
     "truncation_error_bound",
 ]
 
-#: Pixels traversed together (whole image rows); bounds the traversal state, which takes a few
-#: hundred bytes per ray.
-DEFAULT_RAY_CHUNK = 1 << 18
+#: Pixels traversed together (whole image rows); bounds the traversal state, which peaks at
+#: roughly 0.5-0.8 kB per pixel of a chunk (about 100 MB for the default).
+DEFAULT_RAY_CHUNK = 1 << 17
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
@@ -605,7 +605,7 @@ def probabilistic_voxel_grid(
         Half-width ``k`` of the depth window in standard deviations.
     ray_chunk : int
         Pixels traversed together, rounded to whole image rows (at least one row); bounds
-        the memory of the traversal state (a few hundred bytes per ray).
+        the memory of the traversal state (roughly 0.5-0.8 kB per pixel of a chunk).
 
     Returns
     -------
