@@ -72,7 +72,8 @@ def job_read(folder: Path, n_scans: int) -> dict:
     total = 0
     for i in range(n_scans):
         total += np.load(folder / f"{i:06d}.npy").nbytes
-    return {"seconds": time.perf_counter() - start, "bytes": total}
+    return {"seconds": time.perf_counter() - start, "bytes": total,
+            "peak_rss_mib": _peak_rss_mib()}
 
 
 def job_calibrate(folder: Path, n_scans: int) -> dict:
@@ -102,22 +103,22 @@ def job_calibrate(folder: Path, n_scans: int) -> dict:
         fit_stream(model, scans, progress=False)
     return {"seconds": time.perf_counter() - start, "scan_reads": reads["n"],
             "passes": reads["n"] / n_scans, "n_calibration": model.n_calibration_,
-            "occupied_thresholds": model.occupied_thresholds_[[6, 7]].tolist()}
+            "occupied_thresholds": model.occupied_thresholds_[[6, 7]].tolist(),
+            "peak_rss_mib": _peak_rss_mib()}
 
 
 def run_job(name: str, folder: Path, n_scans: int) -> dict:
     code = (f"import json, sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
             f"import bench_stream as b; from pathlib import Path; "
             f"print(json.dumps(b.job_{name}(Path({str(folder)!r}), {n_scans})))")
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     output = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                             text=True).stdout
-    peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    result = json.loads(output.strip().splitlines()[-1])
-    # ru_maxrss of children is the max over all children so far: jobs run in rising order of
-    # memory (read first), and a job that stays below an earlier one reports that earlier max.
-    result["peak_rss_mib"] = max(peak_kib, before) / 1024
-    return result
+    return json.loads(output.strip().splitlines()[-1])
+
+
+def _peak_rss_mib() -> float:
+    """This process's peak resident set size (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def main() -> None:

@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from hcp._base import ConformalClassifierMixin
 from hcp._sets import lac_floors
 from hcp.scores import LABEL_SCORES
 
@@ -43,3 +44,26 @@ def set_builder(score: str, params: dict, thresholds: np.ndarray | float, dtype:
         return lambda block: block >= floors
     limits = np.asarray(thresholds, dtype=np.float64)
     return lambda block: LABEL_SCORES[score](block, **params) <= limits
+
+
+class LabelScoreClassifier(ConformalClassifierMixin):
+    """Shared parameters and set building of SCP and CCCP (one label score, thresholds)."""
+
+    def __init__(
+        self,
+        estimator: Any = None,
+        alpha: Any = 0.1,
+        score: str = "lac",
+        score_params: dict | None = None,
+    ):
+        self.estimator = estimator
+        self.alpha = alpha
+        self.score = score
+        self.score_params = score_params
+
+    def _thresholds(self) -> np.ndarray | float:
+        raise NotImplementedError
+
+    def _set_builder(self, dtype: np.dtype):
+        params = check_score(self.score, self.score_params)
+        return set_builder(self.score, params, self._thresholds(), dtype)

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
-from hcp._base import ConformalClassifierMixin
-from hcp._label_scores import check_score, set_builder, true_label_scores
+from hcp._label_scores import LabelScoreClassifier, check_score, true_label_scores
 from hcp._validation import check_class_alpha
 from hcp.calibration import CalibrationStage
 from hcp.quantile import conformal_ranks
@@ -32,7 +29,7 @@ class _PerClassStage(CalibrationStage):
         self.model.class_counts_ = counts
 
 
-class ClassConditionalConformalClassifier(ConformalClassifierMixin):
+class ClassConditionalConformalClassifier(LabelScoreClassifier):
     """Class-conditional conformal classifier: ``P(y in C(x) | Y = y) >= 1 - alpha_y``.
 
     Each class gets its own conformal threshold from the calibration rows of that class
@@ -76,23 +73,10 @@ class ClassConditionalConformalClassifier(ConformalClassifierMixin):
         "thresholds_", "alpha_", "class_counts_", "classes_", "n_classes_", "n_calibration_"
     )
 
-    def __init__(
-        self,
-        estimator: Any = None,
-        alpha: Any = 0.1,
-        score: str = "lac",
-        score_params: dict | None = None,
-    ):
-        self.estimator = estimator
-        self.alpha = alpha
-        self.score = score
-        self.score_params = score_params
-
     def _stages(self, n_classes: int):
         params = check_score(self.score, self.score_params)
         self.alpha_ = check_class_alpha(self.alpha, n_classes)
         return [_PerClassStage(self, params, self.alpha_)]
 
-    def _set_builder(self, dtype: np.dtype):
-        params = check_score(self.score, self.score_params)
-        return set_builder(self.score, params, self.thresholds_, dtype)
+    def _thresholds(self):
+        return self.thresholds_

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
-from hcp._base import ConformalClassifierMixin
-from hcp._label_scores import check_score, set_builder, true_label_scores
+from hcp._label_scores import LabelScoreClassifier, check_score, true_label_scores
 from hcp._validation import check_alpha
 from hcp.calibration import CalibrationStage
 from hcp.quantile import conformal_rank
@@ -31,7 +28,7 @@ class _MarginalStage(CalibrationStage):
         self.model.threshold_ = float(thresholds[0])
 
 
-class SplitConformalClassifier(ConformalClassifierMixin):
+class SplitConformalClassifier(LabelScoreClassifier):
     """Standard split conformal classifier: ``P(y in C(x)) >= 1 - alpha`` marginally.
 
     One threshold ``q`` is the conformal quantile (:func:`hcp.quantile.conformal_quantile`) of
@@ -73,22 +70,9 @@ class SplitConformalClassifier(ConformalClassifierMixin):
 
     _fitted_attributes = ("threshold_", "classes_", "n_classes_", "n_calibration_")
 
-    def __init__(
-        self,
-        estimator: Any = None,
-        alpha: float = 0.1,
-        score: str = "lac",
-        score_params: dict | None = None,
-    ):
-        self.estimator = estimator
-        self.alpha = alpha
-        self.score = score
-        self.score_params = score_params
-
     def _stages(self, n_classes: int):
         params = check_score(self.score, self.score_params)
         return [_MarginalStage(self, params, check_alpha(self.alpha))]
 
-    def _set_builder(self, dtype: np.dtype):
-        params = check_score(self.score, self.score_params)
-        return set_builder(self.score, params, self.threshold_, dtype)
+    def _thresholds(self):
+        return self.threshold_

@@ -32,31 +32,20 @@ FITTED = ["threshold_", "thresholds_", "occupied_thresholds_", "semantic_thresho
           "class_counts_", "n_calibration_"]
 
 
+@pytest.mark.filterwarnings("ignore:class .* is unattainable:UserWarning")
 @pytest.mark.parametrize("make_model", MODELS)
 @pytest.mark.parametrize("dtype", [np.float16, np.float32])
 @pytest.mark.parametrize("max_candidates", [1, 4_000_000])
 def test_streaming_equals_in_memory_bit_for_bit(make_model, dtype, max_candidates):
     p, y = make_rows(5000, 6, seed=21, rare=[4, 5], empty_share=0.8, dtype=dtype)
     chunks = uneven_chunks(p, y, seed=3)
-    with _ignore_warnings():
-        streamed = fit_streaming(make_model(), chunks, max_candidates=max_candidates)
-        memory = make_model().fit(p, y)
+    streamed = fit_streaming(make_model(), chunks, max_candidates=max_candidates)
+    memory = make_model().fit(p, y)
     for name in FITTED:
         if hasattr(memory, name):
             a, b = np.asarray(getattr(memory, name)), np.asarray(getattr(streamed, name))
             assert a.tobytes() == b.tobytes(), name
     np.testing.assert_array_equal(streamed.predict_set(p), memory.predict_set(p))
-
-
-class _ignore_warnings:
-    def __enter__(self):
-        import warnings
-        self._context = warnings.catch_warnings()
-        self._context.__enter__()
-        warnings.simplefilter("ignore", UserWarning)
-
-    def __exit__(self, *exc):
-        return self._context.__exit__(*exc)
 
 
 def test_ties_and_negative_scores_are_selected_exactly():

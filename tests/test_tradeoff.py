@@ -20,6 +20,7 @@ def test_geometry_scores_equal_counting_reference():
         "iou": tp / (tp + fp + fn), "precision": tp / (tp + fp), "recall": tp / (tp + fn)}
 
 
+@pytest.mark.filterwarnings("ignore:class .* is unattainable:UserWarning")
 def test_tradeoff_rows_match_a_direct_fit_and_move_the_right_way():
     p, y = make_rows(20000, 6, seed=4, rare=[5], empty_share=0.85)
     table = geometric_tradeoff(p[:10000], y[:10000], p[10000:], y[10000:], rare_class=5,
@@ -29,8 +30,7 @@ def test_tradeoff_rows_match_a_direct_fit_and_move_the_right_way():
     assert len(table) == 9
     row = table[(table.score == "kl") & (table.target_recall == 0.4)].iloc[0]
     model = HierarchicalConformalClassifier(alpha=0.5, rare_classes=[5], occupied_alpha=0.6)
-    with _quiet():
-        model.fit(p[:10000], y[:10000])
+    model.fit(p[:10000], y[:10000])
     occupied = model.predict_occupied(p[10000:])
     assert row.achieved_recall == occupied[y[10000:] == 5].mean()
     assert row.iou == geometry_scores(occupied, y[10000:] != 0)["iou"]
@@ -39,17 +39,6 @@ def test_tradeoff_rows_match_a_direct_fit_and_move_the_right_way():
         assert np.all(np.diff(part["recall"].to_numpy()) >= 0)
         # achieved recall tracks the target (calibration split ~ 150 rare rows)
         assert np.all(np.abs(part["achieved_recall"] - part["target_recall"]) < 0.15)
-
-
-class _quiet:
-    def __enter__(self):
-        import warnings
-        self.context = warnings.catch_warnings()
-        self.context.__enter__()
-        warnings.simplefilter("ignore", UserWarning)
-
-    def __exit__(self, *exc):
-        return self.context.__exit__(*exc)
 
 
 def test_plot_draws_one_line_per_score_and_the_baseline():
