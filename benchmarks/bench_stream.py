@@ -117,7 +117,14 @@ def run_job(name: str, folder: Path, n_scans: int) -> dict:
 
 
 def _peak_rss_mib() -> float:
-    """This process's peak resident set size (Linux reports KiB)."""
+    """This process's peak resident set size. /proc's VmHWM belongs to this program image;
+    getrusage's ru_maxrss would be inherited from the parent across exec on Linux."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
