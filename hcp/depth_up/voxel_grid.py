@@ -113,20 +113,19 @@ def _pixel_lines(camera: _Camera, frame: int, rows: slice) -> tuple[Tensor, Tens
 
 
 @dataclass
-class _OtherAxis:
-    """An axis other than a pass's own, as needed to locate and end that pass's segments."""
+class _OtherAxes:
+    """The two axes other than a pass's own, stacked, as needed to locate and end segments.
 
-    start: Tensor  # a_k, 0-d (the camera centre is shared by the rays of a frame)
-    slope: Tensor  # b_k
-    inverse_slope: Tensor  # 1 / b_k (huge where b_k == 0)
-    plane_shift: Tensor  # u_k - a_k: the plane after voxel v is v + u_k (u_k = 1 moving up)
-    direction: Tensor  # s_k = +1 if the ray moves up axis k (or b_k == 0), else -1
-    lift: Tensor  # (s_k - 1) / 2
-    low: Tensor  # the ray's voxel indices along k within its window: low .. high
-    high: Tensor
-    first: bool  # axis k comes before the pass' axis: it wins exact ties
-    stride: int
+    Handling both in one ``(2, n)`` operation halves the number of torch calls per column.
+    """
 
+    start: Tensor  # (2, 1): a_k (the camera centre is shared by the rays of a frame)
+    # (7, 2, R): b_k; 1 / b_k (huge where b_k == 0); u_k - a_k (the plane after voxel v is
+    # v + u_k, u_k = 1 moving up); s_k = +1 moving up (or b_k == 0) else -1; (s_k - 1) / 2;
+    # and the lowest and highest voxel index along k within the ray's window
+    rows: Tensor
+    tie_bias: Tensor  # (2, 1): 0 if axis k comes before the pass' axis (wins ties), else 1
+    strides: tuple[int, int]
 
 @dataclass
 class _Pass:
@@ -141,11 +140,13 @@ class _Pass:
     spacing: Tensor  # D_i
     base_index: Tensor  # flat voxel index after the first crossing, other axes left out
     index_step: Tensor  # s_i * stride_i
-    others: list[_OtherAxis]
+    others: _OtherAxes
     window_end: Tensor
     erfc_scale: Tensor
     erfc_offset: Tensor
     end_is_free: Tensor  # the window end is d + k sigma (moves with d and sigma)
+    value_rows: Tensor  # first_plane .. erfc_offset stacked (see _stack_pass)
+    index_rows: Tensor  # base_index, index_step stacked
 
 
 @dataclass
@@ -174,7 +175,7 @@ def _inverse_slope(slope: Tensor) -> Tensor:
     that lie inside a plane; every depth it produces is far beyond any window.
     """
     huge = torch.finfo(slope.dtype).max / 8
-    return (slope + 0.0).reciprocal_().clamp_(-huge, huge)  # + 0.0 turns -0 into +0
+    return torch.add(slope, 0.0).reciprocal_().clamp_(-huge, huge)  # + 0.0 turns -0 into +0
 
 
 def _index_dtype(dtype: torch.dtype, n_indices: int) -> torch.dtype:
@@ -228,7 +229,9 @@ def _plan(
     upward = slope >= 0
     first_plane = first_voxel + upward.to(dtype)
     first_crossing = (first_plane - start).mul_(inverse_slope)
-    direction = upward.to(index_dtype).mul_(2).sub_(1)
+    voxel_low = torch.minimum(first_voxel, last_voxel)
+    voxel_high = torch.maximum(first_voxel, last_voxel)
+    huge = torch.finfo(dtype).max / 8  # as in _inverse_slope
 
     frame_base = frame * camera.n_cells
     strides = torch.tensor(camera.strides, dtype=index_dtype, device=device)[:, None]
@@ -255,50 +258,67 @@ def _plan(
         order, counts = order[:n_rows], keys[:n_rows].neg().to(torch.int64)
         active = (n_rows - torch.bincount(counts).cumsum(0)[:-1]).tolist()
 
-        def pick(values: Tensor, order: Tensor = order) -> Tensor:
-            return values.index_select(0, order)
+        def pick(values: Tensor, out: Tensor | None = None, order: Tensor = order) -> Tensor:
+            return torch.index_select(values, 0, order, out=out)
 
-        others = []
-        for k in range(3):
-            if k == axis:
-                continue
-            other_slope = pick(slope[k])
-            other_inverse = _inverse_slope(other_slope)  # bitwise as in pass k
-            other_up = other_slope >= 0
-            other_direction = torch.where(other_up, 1.0, -1.0).to(dtype)
-            ends = pick(first_voxel[k]), pick(last_voxel[k])
-            others.append(
-                _OtherAxis(
-                    start=start[k, 0],
-                    slope=other_slope,
-                    inverse_slope=other_inverse,
-                    plane_shift=other_up.to(dtype).sub_(start[k, 0]),
-                    direction=other_direction,
-                    lift=(other_direction - 1).mul_(0.5),
-                    low=torch.minimum(*ends),
-                    high=torch.maximum(*ends),
-                    first=k < axis,
-                    stride=camera.strides[k],
-                )
+        # Gathered straight into stacked buffers (stacking afterwards would copy them again).
+        other_axes = [k for k in range(3) if k != axis]
+        other_rows = slope.new_empty(7, 2, n_rows)
+        for position, k in enumerate(other_axes):
+            (other_slope, other_inverse, shift, other_direction, lift, low, high) = (
+                other_rows[:, position].unbind(0)
             )
-        own_inverse = pick(inverse_slope[axis])
-        index_step = pick(direction[axis]).mul_(camera.strides[axis])
+            pick(slope[k], other_slope)
+            torch.add(other_slope, 0.0, out=other_inverse)  # bitwise as _inverse_slope
+            other_inverse.reciprocal_().clamp_(-huge, huge)
+            other_direction.copy_(other_slope >= 0).mul_(2).sub_(1)
+            torch.add(other_direction, 1, out=shift).mul_(0.5).sub_(start[k, 0])
+            torch.sub(other_direction, 1, out=lift).mul_(0.5)
+            pick(voxel_low[k], low)
+            pick(voxel_high[k], high)
+        others = _OtherAxes(
+            start=start[other_axes],
+            rows=other_rows,
+            tie_bias=torch.tensor([[0.0 if k < axis else 1.0] for k in other_axes],
+                                  dtype=dtype, device=device),
+            strides=(camera.strides[other_axes[0]], camera.strides[other_axes[1]]),
+        )
+        value_rows = slope.new_empty(7, n_rows)
+        first_plane_i, plane_step, own_inverse, spacing, window_end, scale_i, offset_i = (
+            value_rows.unbind(0)
+        )
+        pick(first_plane[axis], first_plane_i)
+        pick(inverse_slope[axis], own_inverse)
+        plane_step.copy_(own_inverse >= 0).mul_(2).sub_(1)
+        torch.abs(own_inverse, out=spacing)
+        pick(z_end, window_end)
+        pick(erfc_scale, scale_i)
+        pick(erfc_offset, offset_i)
+        index_rows = voxel_offset.new_empty(2, n_rows)
+        pick(voxel_offset[axis], index_rows[0]).add_(frame_base)
+        torch.mul(plane_step, camera.strides[axis], out=index_rows[1])
+        index_rows[0] += index_rows[1]
+        first_plane_i, plane_step, own_inverse, spacing, window_end, scale_i, offset_i = (
+            value_rows.unbind(0)
+        )
         passes.append(
             _Pass(
                 rows=order,
                 active=active,
                 start=start[axis, 0],
-                first_plane=pick(first_plane[axis]),
-                plane_step=torch.where(own_inverse >= 0, 1.0, -1.0).to(dtype),
+                first_plane=first_plane_i,
+                plane_step=plane_step,
                 inverse_slope=own_inverse,
-                spacing=own_inverse.abs(),
-                base_index=pick(voxel_offset[axis]).add_(index_step).add_(frame_base),
-                index_step=index_step,
+                spacing=spacing,
+                base_index=index_rows[0],
+                index_step=index_rows[1],
                 others=others,
-                window_end=pick(z_end),
-                erfc_scale=pick(erfc_scale),
-                erfc_offset=pick(erfc_offset),
+                window_end=window_end,
+                erfc_scale=scale_i,
+                erfc_offset=offset_i,
                 end_is_free=pick(end_is_free) if for_gradient else end_is_free[:0],
+                value_rows=value_rows,
+                index_rows=index_rows,
             )
         )
     return _Plan(
@@ -340,9 +360,9 @@ class _Workspace:
         return _Workspace(
             z=like.new_empty(size),
             end=like.new_empty(size),
-            voxel=like.new_empty(size),
-            plane_depth=like.new_empty(size),
-            behind=like.new_empty(size),
+            voxel=like.new_empty(2 * size),
+            plane_depth=like.new_empty(2 * size),
+            behind=like.new_empty(2 * size),
             index=like.new_empty(size, dtype=index_dtype),
             index_long=like.new_empty(size, dtype=long_dtype),
         )
@@ -380,30 +400,35 @@ def _column(
     n = rays.stop - rays.start
     if work is None:
         work = _Workspace.new(step.spacing, n, step.base_index.dtype, torch.int64)
+    # one slice per packed tensor: slicing twenty arrays one by one costs more than the math
+    first_plane, plane_step, inverse_slope, spacing, window_end, _, _ = (
+        step.value_rows[:, rays].unbind(0)
+    )
+    base_index, index_step = step.index_rows[:, rays].unbind(0)
     # z = (p - a_i) / b_i for the plane p = P_i + s_i j, the same expression other passes use
-    z = torch.add(step.first_plane[rays], step.plane_step[rays], alpha=j, out=work.z[:n])
-    z.sub_(step.start).mul_(step.inverse_slope[rays])
-    end = torch.add(z, step.spacing[rays], out=work.end[:n])
-    index = torch.add(step.base_index[rays], step.index_step[rays], alpha=j, out=work.index[:n])
-    voxel, plane_depth, behind = work.voxel[:n], work.plane_depth[:n], work.behind[:n]
-    for other in step.others:
-        torch.addcmul(other.start, other.slope[rays], z, out=voxel).round_()  # nearest plane m
-        torch.sub(voxel, other.start, out=plane_depth).mul_(other.inverse_slope[rays])
-        # 1.0 if plane m is not crossed yet: it lies beyond z, or at z if axis k loses ties
-        # (sign arithmetic: comparisons to bool and back cost more than the rest)
-        torch.sub(plane_depth, z, out=behind).sign_()
-        if other.first:
-            behind.clamp_min_(0)
-        else:
-            behind.add_(1).clamp_max_(1)
-        # voxel index: m (crossed, moving up), m - 1 (not crossed, up), m - 1 / m (down)
-        voxel.add_(other.lift[rays]).addcmul_(other.direction[rays], behind, value=-1)
-        torch.clamp(voxel, other.low[rays], other.high[rays], out=voxel)
-        index.add_(voxel, alpha=other.stride)
-        # next crossing of axis k: the plane after that voxel
-        torch.add(voxel, other.plane_shift[rays], out=plane_depth).mul_(other.inverse_slope[rays])
-        torch.minimum(end, plane_depth, out=end)
-    window_end = step.window_end[rays]
+    z = torch.add(first_plane, plane_step, alpha=j, out=work.z[:n])
+    z.sub_(step.start).mul_(inverse_slope)
+    end = torch.add(z, spacing, out=work.end[:n])
+    index = torch.add(base_index, index_step, alpha=j, out=work.index[:n])
+    voxel = work.voxel[: 2 * n].view(2, n)
+    plane_depth = work.plane_depth[: 2 * n].view(2, n)
+    behind = work.behind[: 2 * n].view(2, n)
+    others = step.others
+    slope, inverse, shift, direction, lift, low, high = others.rows[:, :, rays].unbind(0)
+    torch.addcmul(others.start, slope, z, out=voxel).round_()  # nearest planes m
+    torch.sub(voxel, others.start, out=plane_depth).mul_(inverse)
+    # 1.0 where plane m is not crossed yet: it lies beyond z, or at z if axis k loses ties
+    # (sign arithmetic: comparisons to bool and back cost more than the rest)
+    torch.sub(plane_depth, z, out=behind).sign_().add_(others.tie_bias).clamp_(0, 1)
+    # voxel index: m (crossed, moving up), m - 1 (not crossed, up), m - 1 / m (down)
+    voxel.add_(lift).addcmul_(direction, behind, value=-1)
+    torch.clamp(voxel, low, high, out=voxel)
+    first_voxel, second_voxel = voxel.unbind(0)
+    index.add_(first_voxel, alpha=others.strides[0]).add_(second_voxel, alpha=others.strides[1])
+    # next crossing of each other axis: the plane after its voxel
+    first_next, second_next = torch.add(voxel, shift, out=plane_depth).mul_(inverse).unbind(0)
+    torch.minimum(end, first_next, out=end)
+    torch.minimum(end, second_next, out=end)
     at_window_end = None
     if for_gradient:
         at_window_end = end >= window_end
