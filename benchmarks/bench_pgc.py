@@ -78,18 +78,26 @@ def synthetic_frame(
 def interleaved_medians(
     functions: dict[str, Callable[[], object]], repeats: int, sync: Callable[[], None]
 ) -> dict[str, float]:
-    """Median wall time of each function; calls alternate so load changes hit all alike."""
-    times: dict[str, list[float]] = {name: [] for name in functions}
+    """Median wall and CPU (this thread) time of each function, as ``name`` / ``name_cpu``.
+
+    Calls alternate between the functions so that changes in machine load hit all alike;
+    the CPU time is steadier than the wall time on a shared machine.
+    """
+    wall: dict[str, list[float]] = {name: [] for name in functions}
+    cpu: dict[str, list[float]] = {name: [] for name in functions}
     for function in functions.values():  # warm-up
         function()
     sync()
     for _ in range(repeats):
         for name, function in functions.items():
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.thread_time()
             function()
             sync()
-            times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(values) for name, values in times.items()}
+            wall[name].append(time.perf_counter() - start)
+            cpu[name].append(time.thread_time() - start_cpu)
+    medians = {name: statistics.median(values) for name, values in wall.items()}
+    medians.update({f"{name}_cpu": statistics.median(values) for name, values in cpu.items()})
+    return medians
 
 
 def run(device: torch.device, quick: bool, repeats: int) -> dict[str, float]:
@@ -151,21 +159,25 @@ def main() -> None:
     if torch.cuda.is_available():
         devices.append(torch.device("cuda"))
     header = (
-        f"{'device':<7}{'pixels':>9}{'crossings N':>13}{'PGC ms':>9}{'floor ms':>10}"
+        f"{'device':<9}{'pixels':>7}{'crossings N':>13}{'PGC ms':>9}{'floor ms':>10}"
         f"{'PGC/floor':>11}{'erfc floor ms':>15}{'PGC/erfc':>10}{'binary ms':>11}"
         f"{'PGC/binary':>12}"
     )
     print(f"grid {GRID_SHAPE} at {VOXEL_SIZE} m, {args.threads} CPU thread(s), "
-          f"median of {args.repeats}")
+          f"median of {args.repeats}; 'cpu/thr': CPU time of this thread, else wall time")
     print(header)
     for device in devices:
         t = run(device, args.quick, args.repeats)
-        print(
-            f"{device.type:<7}{int(t['pixels']):>9}{int(t['crossings']):>13}"
-            f"{1e3 * t['pgc']:>9.1f}{1e3 * t['floor']:>10.1f}{t['pgc'] / t['floor']:>11.2f}"
-            f"{1e3 * t['floor_erfc']:>15.1f}{t['pgc'] / t['floor_erfc']:>10.2f}"
-            f"{1e3 * t['binary']:>11.1f}{t['pgc'] / t['binary']:>12.1f}"
-        )
+        clocks = ["", "_cpu"] if device.type == "cpu" else [""]
+        for clock in clocks:
+            pgc, floor = t["pgc" + clock], t["floor" + clock]
+            erfc_floor, binary = t["floor_erfc" + clock], t["binary" + clock]
+            print(
+                f"{device.type + ('/thr' if clock else ''):<9}{int(t['pixels']):>7}"
+                f"{int(t['crossings']):>13}{1e3 * pgc:>9.1f}{1e3 * floor:>10.1f}"
+                f"{pgc / floor:>11.2f}{1e3 * erfc_floor:>15.1f}{pgc / erfc_floor:>10.2f}"
+                f"{1e3 * binary:>11.1f}{pgc / binary:>12.1f}"
+            )
     print(f"voxels with M_p > 0: {int(t['nonzero'])}, with M_p > 0.5: {int(t['occupied'])}")
 
 

@@ -346,8 +346,7 @@ def _long_index_dtype(n_indices: int) -> torch.dtype:
 class _Workspace:
     """Buffers reused by every column of a plan (fresh allocations would page-fault each time)."""
 
-    z: Tensor
-    end: Tensor
+    depths: Tensor  # (2 * size,): a column's segment starts, then its ends (see _column)
     voxel: Tensor
     plane_depth: Tensor
     behind: Tensor  # 1.0 where a plane is not crossed yet
@@ -358,8 +357,7 @@ class _Workspace:
     def new(like: Tensor, size: int, index_dtype: torch.dtype, long_dtype: torch.dtype
             ) -> _Workspace:
         return _Workspace(
-            z=like.new_empty(size),
-            end=like.new_empty(size),
+            depths=like.new_empty(2 * size),
             voxel=like.new_empty(2 * size),
             plane_depth=like.new_empty(2 * size),
             behind=like.new_empty(2 * size),
@@ -406,9 +404,11 @@ def _column(
     )
     base_index, index_step = step.index_rows[:, rays].unbind(0)
     # z = (p - a_i) / b_i for the plane p = P_i + s_i j, the same expression other passes use
-    z = torch.add(first_plane, plane_step, alpha=j, out=work.z[:n])
+    # start and end depths side by side, so that the Gaussian CDF of both is one operation
+    z, end = work.depths[: 2 * n].view(2, n).unbind(0)
+    torch.add(first_plane, plane_step, alpha=j, out=z)
     z.sub_(step.start).mul_(inverse_slope)
-    end = torch.add(z, spacing, out=work.end[:n])
+    torch.add(z, spacing, out=end)
     index = torch.add(base_index, index_step, alpha=j, out=work.index[:n])
     voxel = work.voxel[: 2 * n].view(2, n)
     plane_depth = work.plane_depth[: 2 * n].view(2, n)
@@ -477,12 +477,13 @@ def _deposit(
         grid.index_add_(0, plan.first_index.to(long_dtype), mass, alpha=0.5)
         for step in plan.passes:
             for j, rays in _blocks(step, _BLOCK):
-                index, z, end, _ = _column(step, j, rays, work=work)
+                index, z, _, _ = _column(step, j, rays, work=work)
                 scale, offset = step.erfc_scale[rays], step.erfc_offset[rays]
-                # 2 Φ(t_end) - 2 Φ(t_start), in place: z and end are not needed afterwards
-                mass = torch.addcmul(offset, end, scale, out=end).erfc_()
-                mass -= torch.addcmul(offset, z, scale, out=z).erfc_()
-                grid.index_add_(0, index, mass.clamp_min_(0), alpha=0.5)
+                # 2 Φ(t_end) - 2 Φ(t_start), in place: the depths are not needed afterwards
+                depths = work.depths[: 2 * z.numel()].view(2, -1)
+                start_cdf, end_cdf = torch.addcmul(offset, depths, scale, out=depths).erfc_()
+                mass = end_cdf.sub_(start_cdf).clamp_min_(0)
+                grid.index_add_(0, index, mass, alpha=0.5)
     return grid
 
 
