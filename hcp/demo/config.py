@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 __all__ = ["DemoConfig", "default_config", "quick_config", "VARIANTS", "RARE_CLASSES"]
@@ -87,6 +88,35 @@ class DemoConfig:
     epsilon: float = 1e-3
     threads: int = 2
     quick: bool = False
+
+    def __post_init__(self) -> None:
+        positive = ("n_train", "std_head_epochs", "std_head_batch", "steps", "image_channels",
+                    "depth_channels", "hidden_channels", "threads")
+        for name in positive:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected a positive integer, got {value!r}")
+        if isinstance(self.n_val, bool) or not isinstance(self.n_val, int) or self.n_val < 2:
+            raise ValueError(f"n_val: expected at least 2 validation scenes, got {self.n_val!r}")
+        n_cal = int(round(self.calibration_fraction * self.n_val))
+        if not 0 < n_cal < self.n_val:
+            raise ValueError(
+                f"calibration_fraction: {self.calibration_fraction} of {self.n_val} validation "
+                "scenes leaves no calibration or no test scene")
+        if self.crop_size < 4 or self.crop_size % 4:
+            raise ValueError(f"crop_size: expected a positive multiple of 4, got {self.crop_size}")
+        for name in ("scale", "lr", "std_head_lr", "epsilon"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0) or (name == "scale" and value >= 1):
+                raise ValueError(f"{name}: value {value!r} is out of range")
+        for name, values in (("scales", self.scales), ("recall_targets", self.recall_targets)):
+            for position, value in enumerate(values):
+                if not 0 < value < 1:
+                    raise ValueError(f"{name}: value {value} at index {position} is outside (0, 1)")
+        if self.occupied_alpha_rule != "even":
+            raise ValueError(
+                "occupied_alpha_rule: only 'even' is implemented, got "
+                f"{self.occupied_alpha_rule!r}")
 
     def replace(self, **changes) -> DemoConfig:
         """A copy with some fields changed."""

@@ -125,6 +125,11 @@ def conformal_methods(rows: VoxelRows, alpha: np.ndarray, rare_classes: Sequence
     cal_p, cal_y = rows.calibration_probabilities, rows.calibration_labels
     test_p, test_y = rows.test_probabilities, rows.test_labels
     rare = _rare_present(cal_y, rare_classes)
+    if not rare:
+        names = ", ".join(CLASS_NAMES[c] for c in rare_classes)
+        raise ValueError(
+            f"rare_classes: no calibration voxel of {names}; HCP needs at least one "
+            "(use more validation scenes)")
     scp_alpha = marginal_alpha(alpha, cal_y, N_CLASSES, exclude=0)
     notes: dict = {"scp_alpha": scp_alpha, "rare_classes": rare, "warnings": []}
     results = []
