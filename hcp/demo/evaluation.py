@@ -26,6 +26,7 @@ __all__ = [
     "MethodResult",
     "conformal_methods",
     "scale_sweep",
+    "voxel_split_rows",
     "tradeoff_table",
     "no_cp_geometry",
 ]
@@ -144,6 +145,7 @@ def conformal_methods(rows: VoxelRows, alpha: np.ndarray, rare_classes: Sequence
         sets = estimator.predict_set(test_p)
         occupied = estimator.predict_occupied(test_p) if method == "HCP" else None
         table = report(sets, test_y, alpha, occupied=occupied, class_names=CLASS_NAMES)
+        table.insert(2, "calibration_support", np.bincount(cal_y, minlength=N_CLASSES))
         if method == "HCP":
             table["semantic_alpha"] = estimator.semantic_alpha_
             table["occupied_alpha"] = estimator.occupied_alpha_
@@ -152,6 +154,22 @@ def conformal_methods(rows: VoxelRows, alpha: np.ndarray, rare_classes: Sequence
             covgap=coverage_gap(sets, test_y, alpha), avgsize=average_set_size(sets),
             table=table, estimator=estimator, sets=sets if keep_sets else None))
     return results, notes
+
+
+def voxel_split_rows(rows: VoxelRows, calibration_fraction: float, seed: int) -> VoxelRows:
+    """The same voxels pooled and split at random by voxel instead of by scene.
+
+    Voxels of one scene are correlated, so with a handful of scenes the coverage of a scene
+    split scatters more than a binomial model allows; a voxel split makes calibration and test
+    rows exchangeable, the setting of the coverage guarantee.
+    """
+    probabilities = np.concatenate([rows.calibration_probabilities, rows.test_probabilities])
+    labels = np.concatenate([rows.calibration_labels, rows.test_labels])
+    order = np.random.default_rng([int(seed), 0x70C]).permutation(labels.size)
+    n_cal = int(round(calibration_fraction * labels.size))
+    cal, test = np.sort(order[:n_cal]), np.sort(order[n_cal:])
+    return VoxelRows(probabilities[cal], labels[cal], probabilities[test], labels[test],
+                     np.zeros(0, dtype=np.int64), np.array([0, test.size]))
 
 
 def scale_sweep(rows: VoxelRows, scales: Sequence[float], rare_classes: Sequence[int],

@@ -26,6 +26,7 @@ from hcp.demo.evaluation import (
     split_scenes,
     ssc_row,
     tradeoff_table,
+    voxel_split_rows,
 )
 from hcp.demo.network import (
     OccupancyNetwork,
@@ -180,6 +181,10 @@ def _run(config: DemoConfig, out: Path, progress: bool) -> dict:
     own_results, own_notes = conformal_methods(depth_up, alpha_depth_up, model="depth-up",
                                                **common)
     table2 = base_results + star_results + own_results
+    voxel_split = voxel_split_rows(base, config.calibration_fraction, config.seed)
+    voxel_results, _ = conformal_methods(voxel_split, alpha_base, model="base (voxel split)",
+                                         methods=("HCP",), **common)
+    del voxel_split
     clock.lap("table 2")
 
     # 5. Figure 5 (λ sweep) and Figure 4 (geometric trade-off), both on the base model.
@@ -222,7 +227,8 @@ def _run(config: DemoConfig, out: Path, progress: bool) -> dict:
         out, config=config, table1=table1, table2=table2, notes={
             "base": base_notes, "depth-up*": star_notes, "depth-up": own_notes},
         alphas={"base": alpha_base, "depth-up": alpha_depth_up}, sweep=sweep,
-        tradeoff=tradeoff_frame, no_cp=no_cp, sigma=sigma_stats, figures=figure_paths,
+        tradeoff=tradeoff_frame, no_cp=no_cp, voxel_split=voxel_results[0], sigma=sigma_stats,
+        figures=figure_paths,
         split={"calibration": calibration_scenes.tolist(), "test": test_scenes.tolist(),
                "calibration_rows": int(base.calibration_labels.size),
                "test_rows": int(base.test_labels.size)},

@@ -67,13 +67,13 @@ def _depth_up_verdict(headline: pd.DataFrame, steps: int, n_train: int) -> str:
         lines.append("Both the geometry and the semantics improve, as in the paper's Table 1.")
     else:
         lines.append(
-            "Depth-UP does not improve both numbers here. Reasons we believe matter on this "
-            f"data: each network gets only {steps} steps on {n_train} scenes, so differences of "
-            "a point or two are comparable to what another seed would change (the demo does not "
-            "measure seed-to-seed spread); the synthetic depth error is unbiased Gaussian noise "
-            "that, at this voxel size, mostly moves a surface point by less than a voxel, so the "
-            "binary grid already carries most of what the probabilistic grid adds; and the PSS "
-            "branch adds parameters that such a short training may not exploit.")
+            "Depth-UP does not improve both numbers here, and we do not read the difference as "
+            f"evidence either way: each network gets only {steps} steps on {n_train} scenes, "
+            "several classes are never predicted by any variant (their IoU is 0 in every "
+            "column below), so the comparison is dominated by how far each short training "
+            "got; the demo does not measure the seed-to-seed spread. The synthetic depth error "
+            "is also unbiased Gaussian noise, easier for a network to absorb from the binary "
+            "grid than the biased, heavy-tailed errors of a real monocular network.")
     return " ".join(lines)
 
 
@@ -99,7 +99,8 @@ def _class_coverage_frame(table2) -> pd.DataFrame:
 def _coverage_view(coverage: pd.DataFrame, model: str, method: str) -> pd.DataFrame:
     part = coverage[(coverage["model"] == model) & (coverage["method"] == method)]
     part = part[(part["class_id"] > 0) & (part["support"] > 0)]
-    columns = ["class", "support", "target_coverage", "coverage", "mean_set_size"]
+    columns = ["class", "calibration_support", "support", "target_coverage", "coverage",
+               "mean_set_size"]
     if "occupied_recall" in part:
         columns += ["occupied_recall", "semantic_alpha"]
     return part[columns]
@@ -110,7 +111,7 @@ def _stage_table(clock) -> pd.DataFrame:
 
 
 def write_report(out: Path, *, config: DemoConfig, table1, table2, notes, alphas, sweep,
-                 tradeoff, no_cp, sigma, figures, split, clock) -> dict:
+                 tradeoff, no_cp, voxel_split, sigma, figures, split, clock) -> dict:
     """Write every CSV and ``report.md`` into ``out``; return the summary dict."""
     full, headline, per_class = _table1_frames(table1)
     full.to_csv(out / "table1_ssc.csv", index=False)
@@ -118,6 +119,8 @@ def write_report(out: Path, *, config: DemoConfig, table1, table2, notes, alphas
     cp.to_csv(out / "table2_cp.csv", index=False)
     coverage = _class_coverage_frame(table2)
     coverage.to_csv(out / "table2_class_coverage.csv", index=False)
+    voxel_coverage = _class_coverage_frame([voxel_split])
+    voxel_coverage.to_csv(out / "table2_voxel_split_coverage.csv", index=False)
     alpha_frame = pd.DataFrame({"class_id": np.arange(len(CLASS_NAMES)), "class": CLASS_NAMES,
                                 "alpha_base": alphas["base"],
                                 "alpha_depth_up": alphas["depth-up"]})
@@ -232,6 +235,16 @@ def write_report(out: Path, *, config: DemoConfig, table1, table2, notes, alphas
         "All methods and classes: `table2_class_coverage.csv`; the targets: "
         "`table2_alpha.csv`.",
         "",
+        "Voxels of one scene are correlated (one truck is hundreds of voxels), so with "
+        f"{len(split['calibration'])} calibration scenes a class's coverage scatters around its "
+        "target far more than a binomial model of independent voxels allows, for CCCP and HCP "
+        "alike. The guarantee is for exchangeable calibration and test rows; the same voxels "
+        "split at random **by voxel** (30 % / 70 %) give HCP on the base model, at the same "
+        f"targets (CovGap {voxel_split.covgap:.3f}, AvgSize {voxel_split.avgsize:.3f}; "
+        "`table2_voxel_split_coverage.csv`):",
+        "",
+        markdown_table(_coverage_view(voxel_coverage, voxel_split.model, "HCP"), 3),
+        "",
         "## 4. Figure 4 analogue: geometry IoU vs occupied recall of a rare class",
         "",
         "For each geometric score (KL, class = `lac`, occupied) the occupied-recall target of "
@@ -269,6 +282,7 @@ def write_report(out: Path, *, config: DemoConfig, table1, table2, notes, alphas
         f"![training]({figures['training']})",
         "",
         "Files: `table1_ssc.csv`, `table2_cp.csv`, `table2_class_coverage.csv`, "
+        "`table2_voxel_split_coverage.csv`, "
         "`table2_alpha.csv`, `fig4_tradeoff.csv`, `fig5_scale_sweep.csv`, `sigma_head.csv`, "
         "`summary.json`.",
         "",
@@ -282,6 +296,8 @@ def write_report(out: Path, *, config: DemoConfig, table1, table2, notes, alphas
                                                                "mIoU")} for row in table1},
         "table2": {f"{r.model}/{r.name}": {"CovGap": float(r.covgap),
                                            "AvgSize": float(r.avgsize)} for r in table2},
+        "voxel_split_hcp": {"CovGap": float(voxel_split.covgap),
+                            "AvgSize": float(voxel_split.avgsize)},
         "scp_alpha": {"base": float(base_notes["scp_alpha"]),
                       "depth-up": float(notes["depth-up"]["scp_alpha"])},
         "sigma": {k: float(v) for k, v in sigma.items()},
