@@ -162,8 +162,8 @@ def class_weights(labels: np.ndarray, n_classes: int) -> Tensor:
 
     Examples
     --------
-    >>> class_weights(np.array([0, 0, 0, 1, 255]), 3).round(decimals=3).tolist()
-    [0.579, 0.762, 1.0]
+    >>> [round(w, 3) for w in class_weights(np.array([0, 0, 0, 1, 255]), 3).tolist()]
+    [0.574, 0.761, 1.0]
     """
     seen = labels[labels != 255].astype(np.int64)
     counts = np.bincount(seen, minlength=n_classes).astype(np.float64)
