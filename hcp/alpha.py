@@ -14,6 +14,9 @@ __all__ = [
     "semantic_alpha",
     "even_occupied_alpha",
     "marginal_alpha",
+    "argmax_error_counts",
+    "scaled_error_alpha_from_counts",
+    "marginal_alpha_from_counts",
 ]
 
 
@@ -28,12 +31,9 @@ def class_error_rates(probabilities: Any, labels: Any) -> np.ndarray:
     """
     p = check_probabilities(probabilities)
     y = check_labels(labels, p.shape[1], p.shape[0])
-    k = p.shape[1]
-    wrong = np.argmax(p, axis=1) != y
-    totals = np.bincount(y, minlength=k).astype(np.float64)
-    errors = np.bincount(y, weights=wrong, minlength=k)
+    support, errors = argmax_error_counts(p, y)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(totals > 0, errors / totals, np.nan)
+        return np.where(support > 0, errors / support, np.nan)
 
 
 def scaled_error_alpha(
@@ -52,13 +52,40 @@ def scaled_error_alpha(
     >>> scaled_error_alpha(P, [0, 1, 1, 1], scale=0.9).round(4).tolist()
     [0.0001, 0.3]
     """
+    p = check_probabilities(probabilities)
+    y = check_labels(labels, p.shape[1], p.shape[0])
+    support, errors = argmax_error_counts(p, y)
+    return scaled_error_alpha_from_counts(support, errors, scale, min_alpha)
+
+
+def argmax_error_counts(probabilities: np.ndarray, labels: np.ndarray):
+    """Rows per class and argmax errors per class (summable over chunks of a stream)."""
+    k = probabilities.shape[1]
+    wrong = np.argmax(probabilities, axis=1) != labels
+    support = np.bincount(labels, minlength=k)
+    errors = np.bincount(labels[wrong], minlength=k)
+    return support.astype(np.int64), errors.astype(np.int64)
+
+
+def scaled_error_alpha_from_counts(
+    support: Any, errors: Any, scale: float = 0.86, min_alpha: float = 1e-4
+) -> np.ndarray:
+    """:func:`scaled_error_alpha` from per-class row and argmax-error counts.
+
+    Examples
+    --------
+    >>> scaled_error_alpha_from_counts([1, 3, 0], [0, 1, 0], scale=0.9).round(4).tolist()
+    [0.0001, 0.3, 0.9]
+    """
     if not 0 < scale < 1:
         raise ValueError(f"scale: must lie strictly between 0 and 1, got {scale}")
     if not 0 < min_alpha < 1:
         raise ValueError(f"min_alpha: must lie strictly between 0 and 1, got {min_alpha}")
-    errors = class_error_rates(probabilities, labels)
-    errors = np.where(np.isnan(errors), 1.0, errors)
-    return np.clip(scale * errors, min_alpha, None)
+    support = np.asarray(support, dtype=np.float64)
+    errors = np.asarray(errors, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rates = np.where(support > 0, errors / support, 1.0)
+    return np.clip(scale * rates, min_alpha, None)
 
 
 def semantic_alpha(alpha: Any, occupied_alpha: Any) -> np.ndarray:
@@ -103,8 +130,20 @@ def marginal_alpha(alpha: Any, labels: Any, n_classes: int, exclude: Any = None)
     0.15
     """
     y = check_labels(labels, n_classes)
+    return marginal_alpha_from_counts(alpha, np.bincount(y, minlength=n_classes), exclude)
+
+
+def marginal_alpha_from_counts(alpha: Any, support: Any, exclude: Any = None) -> float:
+    """:func:`marginal_alpha` from per-class row counts.
+
+    Examples
+    --------
+    >>> marginal_alpha_from_counts([0.01, 0.1, 0.3], [90, 3, 1], exclude=0)
+    0.15
+    """
+    weights = np.asarray(support, dtype=np.float64).copy()
+    n_classes = weights.shape[0]
     alpha = np.broadcast_to(np.asarray(alpha, dtype=np.float64), (n_classes,)).copy()
-    weights = np.bincount(y, minlength=n_classes).astype(np.float64)
     if exclude is not None:
         weights[np.atleast_1d(np.asarray(exclude, dtype=np.int64))] = 0.0
     if weights.sum() == 0:

@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 
 import hcp
+from hcp.alpha import marginal_alpha_from_counts, scaled_error_alpha_from_counts
 from hcp.hierarchical import GEOMETRIC_SCORE_NAMES
 from hcp.occ import LazyScans, SSCMetrics, fit_stream, grid_to_rows, predict_scan
 from hcp.occ.datasets import kitti360, nuscenes, semantickitti
@@ -265,46 +266,12 @@ def argmax_error_counts(scans: LazyScans, ids: Sequence[str],
             raise ValueError(
                 f"scan {scan_id}: has {n_classes} classes, earlier scans {support.shape[0]}"
             )
-        wrong = np.argmax(rows.rows, axis=1) != rows.labels
-        support += np.bincount(rows.labels, minlength=n_classes)
-        errors += np.bincount(rows.labels[wrong], minlength=n_classes)
+        scan_support, scan_errors = hcp.alpha.argmax_error_counts(rows.rows, rows.labels)
+        support += scan_support
+        errors += scan_errors
     if support is None:
         raise CommandError("no scans to calibrate on")
     return support, errors
-
-
-def scaled_alpha_from_counts(support: np.ndarray, errors: np.ndarray, scale: float,
-                             min_alpha: float = MIN_ALPHA) -> np.ndarray:
-    """``α_y = scale × argmax error rate`` from counts, as :func:`hcp.alpha.scaled_error_alpha`.
-
-    A class without rows counts as always wrong (α = scale); α is floored at ``min_alpha``.
-
-    Examples
-    --------
-    >>> scaled_alpha_from_counts(np.array([1, 3]), np.array([0, 1]), 0.9).round(4).tolist()
-    [0.0001, 0.3]
-    """
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rates = np.where(support > 0, errors.astype(np.float64) / support, np.nan)
-    rates = np.where(np.isnan(rates), 1.0, rates)
-    return np.clip(scale * rates, min_alpha, None)
-
-
-def marginal_alpha_from_counts(alpha: np.ndarray, support: np.ndarray, empty_class: int) -> float:
-    """``Σ_y π_y α_y`` over the non-empty classes, as :func:`hcp.alpha.marginal_alpha` with
-    ``exclude=empty_class``.
-
-    Examples
-    --------
-    >>> marginal_alpha_from_counts(np.array([0.01, 0.1, 0.3]), np.array([90, 3, 1]), 0)
-    0.15
-    """
-    weights = support.astype(np.float64)
-    weights[empty_class] = 0.0
-    if weights.sum() == 0:
-        raise CommandError("--lambda: the calibration scans hold no non-empty voxels")
-    alpha = np.where(weights > 0, alpha, 0.0)
-    return float(np.dot(weights, alpha) / weights.sum())
 
 
 # -- calibrate ------------------------------------------------------------------------------
@@ -374,7 +341,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         protocol = {"kind": "fixed", "alpha": alpha}
     else:
         support, errors = argmax_error_counts(scans, ids, progress)
-        target_alpha = scaled_alpha_from_counts(support, errors, scale)
+        target_alpha = scaled_error_alpha_from_counts(support, errors, scale, MIN_ALPHA)
         protocol = {
             "kind": "lambda", "lambda": scale, "min_alpha": MIN_ALPHA,
             "rule": "alpha_y = lambda x (argmax error rate of class y on the calibration "
@@ -384,7 +351,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         }
         fit_alpha = target_alpha
         if args.method == "scp":
-            fit_alpha = marginal_alpha_from_counts(target_alpha, support, empty_class)
+            if np.delete(support, empty_class).sum() == 0:
+                raise CommandError("--lambda: the calibration scans hold no non-empty voxels")
+            fit_alpha = marginal_alpha_from_counts(target_alpha, support, exclude=empty_class)
             protocol["scp_alpha"] = fit_alpha
             protocol["scp_alpha_rule"] = (
                 "SCP has one alpha: the marginal error the per-class targets imply over the "
