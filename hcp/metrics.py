@@ -83,7 +83,7 @@ def _target_alphas(alpha: Any, n_classes: int, empty_class: Any) -> np.ndarray:
     alphas = np.asarray(alpha, dtype=np.float64).copy()
     background = background_mask(n_classes, empty_class)
     if alphas.shape == (n_classes,):
-        alphas[background] = 0.5  # placeholder, never read
+        alphas[background] = 0.5  # any valid value: background entries are set to NaN below
     alphas = check_class_alpha(alphas, n_classes)
     alphas[background] = np.nan
     return alphas
