@@ -287,8 +287,16 @@ def _check_method_options(args: argparse.Namespace) -> None:
         raise CommandError("--rare-classes: required for --method hcp (e.g. 6,7)")
 
 
+#: --occupied-alpha default: the estimator's. The even split is offered but is no default: under
+#: the λ protocol a rare class the network gets wrong has a large α_y, the even split then gives
+#: a large α_o, a narrow gate, and unattainable targets for the common classes.
+DEFAULT_OCCUPIED_ALPHA = 0.1
+
+
 def _occupied_alpha_rule(text: str | None) -> float | str:
-    if text is None or text == "even":
+    if text is None:
+        return DEFAULT_OCCUPIED_ALPHA
+    if text == "even":
         return "even"
     return _parse_alpha(text, "--occupied-alpha")
 
@@ -780,8 +788,8 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--rare-classes", metavar="LIST",
                            help="hcp: rare classes, indices or names (e.g. 6,7)")
     calibrate.add_argument("--occupied-alpha", metavar="A|even",
-                           help="hcp: occupied error rate of the rare classes, or 'even' "
-                                "(1 - alpha_o = sqrt(1 - alpha_y); the default)")
+                           help="hcp: occupied error rate of the rare classes (default 0.1), "
+                                "or 'even' (1 - alpha_o = sqrt(1 - alpha_y))")
     calibrate.add_argument("--geometric-score", choices=GEOMETRIC_SCORE_NAMES,
                            help="hcp: geometric score (default kl)")
     calibrate.add_argument("--epsilon", type=float, metavar="E",

@@ -75,7 +75,7 @@ def _reference_model(method: str, alpha):
     if method == "cccp":
         return hcp.ClassConditionalConformalClassifier(alpha=alpha)
     return hcp.HierarchicalConformalClassifier(alpha=alpha, rare_classes=RARE,
-                                               occupied_alpha="even", empty_class=0)
+                                               occupied_alpha=0.1, empty_class=0)
 
 
 def _run(argv, capsys):
@@ -245,7 +245,7 @@ def test_semantickitti_files_end_to_end(tmp_path, capsys):
     assert status == 0, err
     targets = scaled_error_alpha(P, y, scale=0.86)
     reference = hcp.HierarchicalConformalClassifier(
-        alpha=targets, rare_classes=[6, 7], occupied_alpha="even").fit(P, y)
+        alpha=targets, rare_classes=[6, 7], occupied_alpha=0.1).fit(P, y)
     assert json.loads(calib.read_text()) == json.loads(reference.to_json())
     out_json = tmp_path / "eval.json"
     status, out, err = _run(["evaluate", "--calibration", calib, "--probs", tmp_path / "probs",
@@ -500,7 +500,7 @@ def test_nuscenes_layout_pairs_scene_token_ids(tmp_path, capsys):
                            "--out", calib, "--quiet"], capsys)
     assert status == 0, err
     reference = hcp.HierarchicalConformalClassifier(
-        alpha=0.2, rare_classes=[7], occupied_alpha="even", empty_class=17,
+        alpha=0.2, rare_classes=[7], occupied_alpha=0.1, empty_class=17,
     ).fit(np.concatenate(rows), np.concatenate(labels_kept))
     assert json.loads(calib.read_text()) == json.loads(reference.to_json())
     status, _, err = _run(["predict", "--calibration", calib, "--probs", tmp_path / "probs",
@@ -530,7 +530,7 @@ def test_occupancy_guide_runs(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert "rare-class occupied alpha" in out
     # The numbers the guide quotes.
-    for line in ("scp  CovGap 0.297  AvgSize 0.331", "cccp CovGap 0.025  AvgSize 0.475",
-                 "hcp  CovGap 0.033  AvgSize 3.603"):
+    for line in ("scp  CovGap 0.143  AvgSize 0.174", "cccp CovGap 0.052  AvgSize 0.464",
+                 "hcp  CovGap 0.037  AvgSize 0.426"):
         assert line in out
         assert " ".join(line.split()) in " ".join(GUIDE.read_text().split())
