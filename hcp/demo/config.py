@@ -51,9 +51,10 @@ class DemoConfig:
         λ values of the Figure 5 sweep.
     recall_targets : tuple of float
         Occupied-recall targets of the Figure 4 sweep (``occupied_alpha = 1 - target``).
-    occupied_alpha_rule : str
-        How HCP splits a rare class's target between its two levels ("even":
-        ``1 - α_o = sqrt(1 - α_y)``).
+    occupied_alpha_rule : float or str
+        The rare classes' occupied α of HCP: a number in (0, 1) (default 0.1, the estimator's
+        default), or ``"even"`` for the split ``1 - α_o = sqrt(1 - α_y)`` — which, under the λ
+        protocol, gives rare classes the network gets wrong a large α_o and a narrow gate.
     epsilon : float
         ε of the KL geometric score.
     threads : int
@@ -84,7 +85,7 @@ class DemoConfig:
     scale: float = 0.86
     scales: tuple[float, ...] = (0.86, 0.89, 0.92, 0.95, 0.98)
     recall_targets: tuple[float, ...] = (0.2, 0.3, 0.4, 0.5, 0.6)
-    occupied_alpha_rule: str = "even"
+    occupied_alpha_rule: float | str = 0.1
     epsilon: float = 1e-3
     threads: int = 2
     quick: bool = False
@@ -113,10 +114,10 @@ class DemoConfig:
             for position, value in enumerate(values):
                 if not 0 < value < 1:
                     raise ValueError(f"{name}: value {value} at index {position} is outside (0, 1)")
-        if self.occupied_alpha_rule != "even":
+        rule = self.occupied_alpha_rule
+        if rule != "even" and not (isinstance(rule, float | int) and 0 < rule < 1):
             raise ValueError(
-                "occupied_alpha_rule: only 'even' is implemented, got "
-                f"{self.occupied_alpha_rule!r}")
+                f"occupied_alpha_rule: expected 'even' or a number in (0, 1), got {rule!r}")
 
     def replace(self, **changes) -> DemoConfig:
         """A copy with some fields changed."""

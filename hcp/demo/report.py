@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from hcp.alpha import even_occupied_alpha
 from hcp.demo.config import RARE_CLASSES, DemoConfig
 from hcp.occ.synthetic import CLASS_NAMES
 
@@ -133,7 +134,9 @@ def write_report(out: Path, *, config: DemoConfig, table1, table2, notes, alphas
 
     rare_names = ", ".join(f"{CLASS_NAMES[c]} ({c})" for c in RARE_CLASSES)
     base_notes = notes["base"]
-    occupied_alpha = 1.0 - np.sqrt(1.0 - alphas["base"][list(base_notes["rare_classes"])])
+    rare_alpha = alphas["base"][list(base_notes["rare_classes"])]
+    occupied_alpha = (even_occupied_alpha(rare_alpha) if config.occupied_alpha_rule == "even"
+                      else np.full(rare_alpha.shape, float(config.occupied_alpha_rule)))
     rare_used = ", ".join(f"{CLASS_NAMES[c]}: α = {alphas['base'][c]:.3f}, α_o = {a:.3f}"
                           for c, a in zip(base_notes["rare_classes"], occupied_alpha,
                                                      strict=True))
@@ -208,8 +211,12 @@ def write_report(out: Path, *, config: DemoConfig, table1, table2, notes, alphas
         f"{base_notes['scp_alpha']:.4f} (base), {notes['depth-up']['scp_alpha']:.4f} "
         "(Depth-UP).",
         f"* HCP: rare classes {rare_names}; KL geometric score, ε = {config.epsilon:g}; the "
-        f"rare classes' occupied α follows the **{config.occupied_alpha_rule}** split, "
-        "1 − α_o = sqrt(1 − α_y), and every other class gets the calibration miss rate "
+        + ("rare classes' occupied α follows the **even** split, 1 − α_o = sqrt(1 − α_y)"
+           if config.occupied_alpha_rule == "even" else
+           f"rare classes' occupied α is **{config.occupied_alpha_rule:g}** (the estimator's "
+           "default; the even split 1 − α_o = sqrt(1 − α_y) would give the rare classes, which "
+           "the network mostly gets wrong, a large α_o and a narrow gate)")
+        + ", and every other class gets the calibration miss rate "
         f"(Algorithm 1). Base model: {rare_used}."
         + (f" Not used (no calibration voxel): {', '.join(dropped)}." if dropped else ""),
         "* CovGap: mean over occupied classes present in the test voxels of |c_y − (1 − α_y)|; "
