@@ -49,14 +49,3 @@ def lac_floors(thresholds: np.ndarray, dtype: np.dtype) -> np.ndarray:
     """Per-class probability floors (array of ``dtype``) for LAC thresholds."""
     thresholds = np.atleast_1d(np.asarray(thresholds, dtype=np.float64))
     return np.array([lac_probability_floor(t, dtype) for t in thresholds], dtype=dtype)
-
-
-def lac_sets(probabilities: np.ndarray, thresholds: np.ndarray | float) -> np.ndarray:
-    """Boolean sets ``{y : 1 - p_y <= t_y}`` in one comparison pass in the input dtype.
-
-    ``thresholds`` is a scalar (one for every class) or an array of length K.
-    """
-    floors = lac_floors(np.asarray(thresholds), probabilities.dtype)
-    if floors.shape[0] == 1:
-        return probabilities >= floors[0]
-    return probabilities >= floors[None, :]

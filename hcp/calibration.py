@@ -64,7 +64,7 @@ def group_counts(groups: np.ndarray | None, n_rows: int, n_groups: int) -> np.nd
     return np.bincount(used, minlength=n_groups)[:n_groups].astype(np.int64)
 
 
-def _concatenate(parts: list, n_groups: int, tally_size: int):
+def _concatenate(parts: list, tally_size: int):
     if not parts:
         return np.empty(0), None, (np.zeros(tally_size, dtype=np.int64) if tally_size else None)
     scores = np.concatenate([part[0] for part in parts])
@@ -92,7 +92,7 @@ def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray, name: str 
             else validated_blocks(probabilities, name, check=False)
         )
         parts = [stage.score_rows(block, labels[rows]) for rows, block in blocks]
-        scores, groups, tally = _concatenate(parts, stage.n_groups, stage.tally_size)
+        scores, groups, tally = _concatenate(parts, stage.tally_size)
         counts = group_counts(groups, scores.shape[0], stage.n_groups)
         ranks = stage.ranks(counts, tally)
         thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups, counts)
