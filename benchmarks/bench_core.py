@@ -2,22 +2,45 @@
 
 Everything is measured in one run on the same array (this machine is noisy, so only ratios
 are meaningful): ``n`` rows of ``K`` float32 softmax probabilities, calibrated and predicted on
-the same rows. The floor is one numpy pass over the array (``P.argmax(1)``).
+the same rows. The floor is one numpy pass over the array (``P.argmax(1)``). Each peer's
+prediction sets are compared with ours element for element.
 
-Run: ``.venv/bin/python benchmarks/bench_core.py [--rows 1000000] [--repeats 5]``
+Run: ``.venv/bin/python benchmarks/bench_core.py [--rows 1000000] [--repeats 7] [--json PATH]``
+(``--quick``: 100,000 rows, 3 repeats). ``report(result)`` turns the ``--json`` dict into the
+markdown section of ``benchmarks/RESULTS.md``.
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 import warnings
+from typing import Any
 
 import numpy as np
+from _common import agreement, markdown_table, median_time, package_version, write_json
 
 import hcp
+
+#: Display names of the measured methods, in table order. ``{m}`` is the crepes slice size.
+LABELS = {
+    "floor": "floor: `P.argmax(1)`",
+    "hcp_scp": "hcp SCP",
+    "hcp_cccp": "hcp CCCP",
+    "hcp_hcp": "hcp HCP (KL)",
+    "mapie_scp": "MAPIE {mapie} SCP (LAC)",
+    "torchcp_scp": "TorchCP {torchcp} SCP (LAC, CPU)",
+    "torchcp_cccp": "TorchCP {torchcp} CCCP (LAC, CPU)",
+    "hcp_scp_slice": "hcp SCP ({m:,}-row slice)",
+    "crepes_scp": "crepes {crepes} SCP ({m:,}-row slice)",
+}
+
+#: (peer, ours): each peer is compared with the hcp method that computes the same sets.
+PAIRS = (("mapie_scp", "hcp_scp"), ("torchcp_scp", "hcp_scp"), ("torchcp_cccp", "hcp_cccp"),
+         ("crepes_scp", "hcp_scp_slice"))
+
+#: Methods timed on the crepes slice rather than the full array.
+SLICE = ("hcp_scp_slice", "crepes_scp")
 
 
 def make_probabilities(n: int, k: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -35,15 +58,6 @@ def make_probabilities(n: int, k: int, seed: int = 0) -> tuple[np.ndarray, np.nd
     probs = np.exp(logits)
     probs /= probs.sum(axis=1, keepdims=True)
     return probs.astype(np.float32), y
-
-
-def timed(function, repeats: int) -> tuple[float, object]:
-    times, result = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), result
 
 
 class _Identity:
@@ -66,34 +80,58 @@ class _Identity:
         return True
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rows", type=int, default=1_000_000)
-    parser.add_argument("--classes", type=int, default=20)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--alpha", type=float, default=0.1)
-    parser.add_argument("--crepes-rows", type=int, default=5000)
-    args = parser.parse_args()
-    P, y = make_probabilities(args.rows, args.classes)
-    alpha, k = args.alpha, args.classes
-    results: dict[str, float] = {}
+
+
+def _torchcp_predictors():
+    """TorchCP's split and class-conditional predictors and its LAC score (ImportError if
+    TorchCP cannot be imported)."""
+    import types
+
+    # TorchCP's package import wants torchsort, which only its training losses use.
+    stand_in = types.ModuleType("torchsort")
+
+    def _unavailable(*args, **kwargs):
+        raise NotImplementedError("torchsort stand-in: TorchCP training losses unsupported")
+
+    stand_in.soft_rank = stand_in.soft_sort = _unavailable
+    sys.modules.setdefault("torchsort", stand_in)
+    from torchcp.classification.predictor import ClassConditionalPredictor, SplitPredictor
+    from torchcp.classification.score import LAC
+
+    return SplitPredictor, ClassConditionalPredictor, LAC
+
+
+def measure(rows: int, classes: int, repeats: int, alpha: float,
+            crepes_rows: int) -> dict[str, Any]:
+    """Time every method on one generated array; return the ``--json`` dict.
+
+    ``seconds[name]`` is the median of ``times[name]`` (``repeats`` calls for ours and
+    TorchCP, about half as many for MAPIE and crepes, which are slower); ``identical_sets``
+    says, per peer, whether its sets equal ours element for element.
+    """
+    P, y = make_probabilities(rows, classes)
+    k = classes
+    seconds: dict[str, float] = {}
+    times: dict[str, list[float]] = {}
     sets: dict[str, np.ndarray] = {}
+    skipped: dict[str, str] = {}
 
-    results["floor: P.argmax(1)"], _ = timed(lambda: P.argmax(1), args.repeats)
+    def record(name, function, n_repeats, keep_sets=True):
+        seconds[name], result, times[name] = median_time(function, n_repeats)
+        if keep_sets:
+            sets[name] = np.asarray(result, dtype=bool)
 
-    def ours(model):
+    record("floor", lambda: P.argmax(1), repeats, keep_sets=False)
+
+    def ours(model, P=P, y=y):
         return lambda: model.fit(P, y).predict_set(P)
 
-    results["hcp SCP"], sets["hcp SCP"] = timed(
-        ours(hcp.SplitConformalClassifier(alpha=alpha)), args.repeats
-    )
-    results["hcp CCCP"], sets["hcp CCCP"] = timed(
-        ours(hcp.ClassConditionalConformalClassifier(alpha=alpha)), args.repeats
-    )
+    record("hcp_scp", ours(hcp.SplitConformalClassifier(alpha=alpha)), repeats)
+    record("hcp_cccp", ours(hcp.ClassConditionalConformalClassifier(alpha=alpha)), repeats)
     hcp_model = hcp.HierarchicalConformalClassifier(
         alpha=alpha, rare_classes=[k - 2, k - 1], occupied_alpha=alpha / 2
     )
-    results["hcp HCP (kl)"], _ = timed(ours(hcp_model), args.repeats)
+    record("hcp_hcp", ours(hcp_model), repeats, keep_sets=False)
 
     try:
         from mapie.classification import SplitConformalClassifier as MapieSCP
@@ -108,54 +146,35 @@ def main() -> None:
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            results["MAPIE 1.x SCP"], sets["MAPIE 1.x SCP"] = timed(
-                mapie_scp, max(1, args.repeats // 2)
-            )
-    except ImportError:
-        print("MAPIE not installed: skipped")
+            record("mapie_scp", mapie_scp, max(1, repeats // 2))
+    except ImportError as error:
+        skipped["mapie_scp"] = f"MAPIE not importable: {error}"
 
     try:
-        import types
-
         import torch
 
-        # TorchCP's package import wants torchsort, which only its training losses use.
-        stand_in = types.ModuleType("torchsort")
-
-        def _unavailable(*args, **kwargs):
-            raise NotImplementedError("torchsort stand-in: TorchCP training losses unsupported")
-
-        stand_in.soft_rank = stand_in.soft_sort = _unavailable
-        sys.modules.setdefault("torchsort", stand_in)
-        from torchcp.classification.predictor import ClassConditionalPredictor, SplitPredictor
-        from torchcp.classification.score import LAC
-
+        split_predictor, class_conditional_predictor, lac = _torchcp_predictors()
         P_t, y_t = torch.from_numpy(P), torch.from_numpy(y)
 
         def torchcp(predictor_class):
             def run():
-                predictor = predictor_class(LAC(score_type="identity"), alpha=alpha)
+                predictor = predictor_class(lac(score_type="identity"), alpha=alpha)
                 predictor.calculate_threshold(P_t, y_t, alpha)
                 return predictor.predict_with_logits(P_t)
 
             return run
 
-        results["TorchCP SCP"], torchcp_sets = timed(torchcp(SplitPredictor), args.repeats)
-        sets["TorchCP SCP"] = np.asarray(torchcp_sets, dtype=bool)
-        results["TorchCP CCCP"], torchcp_sets = timed(
-            torchcp(ClassConditionalPredictor), args.repeats
-        )
-        sets["TorchCP CCCP"] = np.asarray(torchcp_sets, dtype=bool)
+        record("torchcp_scp", torchcp(split_predictor), repeats)
+        record("torchcp_cccp", torchcp(class_conditional_predictor), repeats)
     except ImportError as error:
-        print(f"TorchCP not importable ({error}): skipped")
+        skipped["torchcp_scp"] = skipped["torchcp_cccp"] = f"TorchCP not importable: {error}"
 
+    # crepes computes a p-value per test cell by searching the calibration scores; it is
+    # ~4 orders of magnitude slower, so it runs on a slice and is compared on that slice.
+    m = min(crepes_rows, rows)
+    P_small, y_small = P[:m], y[:m]
     try:
         from crepes import ConformalClassifier
-
-        # crepes computes a p-value per test cell by searching the calibration scores; it is
-        # ~4 orders of magnitude slower, so it runs on a slice and is compared on that slice.
-        m = min(args.crepes_rows, P.shape[0])
-        P_small, y_small = P[:m], y[:m]
 
         def crepes_scp():
             model = ConformalClassifier()
@@ -164,31 +183,133 @@ def main() -> None:
                                      smoothing=False)
 
         small = hcp.SplitConformalClassifier(alpha=alpha)
-        seconds_small, sets["hcp SCP (slice)"] = timed(
-            lambda: small.fit(P_small, y_small).predict_set(P_small), args.repeats
-        )
-        crepes_seconds, crepes_sets = timed(crepes_scp, 1)
-        sets[f"crepes SCP ({m:,} rows)"] = np.asarray(crepes_sets, dtype=bool)
-        results[f"crepes SCP ({m:,} rows)"] = crepes_seconds
-        results["hcp SCP (slice)"] = seconds_small
-    except ImportError:
-        print("crepes not installed: skipped")
+        record("hcp_scp_slice", ours(small, P_small, y_small), repeats)
+        record("crepes_scp", crepes_scp, max(1, repeats // 2))
+    except ImportError as error:
+        skipped["crepes_scp"] = f"crepes not importable: {error}"
 
-    floor = results["floor: P.argmax(1)"]
-    print(f"\n{args.rows:,} x {k} float32, alpha={alpha}, median of {args.repeats}\n")
-    print(f"{'method':<22}{'seconds':>10}{'x floor':>10}")
-    for name, seconds in results.items():
-        print(f"{name:<22}{seconds:>10.4f}{seconds / floor:>10.2f}")
+    identical = {peer: bool(np.array_equal(sets[ours_name], sets[peer]))
+                 for peer, ours_name in PAIRS if peer in sets}
+    return {
+        "benchmark": "core",
+        "args": {"rows": rows, "classes": classes, "repeats": repeats, "alpha": alpha,
+                 "crepes_rows": crepes_rows},
+        "crepes_slice_rows": m,
+        "seconds": seconds,
+        "times": times,
+        "identical_sets": identical,
+        "skipped": skipped,
+        "versions": {name: package_version(name) for name in ("mapie", "torchcp", "crepes")},
+    }
+
+
+def _labels(result: dict) -> dict[str, str]:
+    versions = {"mapie": "?", "torchcp": "?", "crepes": "?", **result["versions"]}
+    return {name: label.format(m=result["crepes_slice_rows"], **versions)
+            for name, label in LABELS.items()}
+
+
+def _ratio_lines(result: dict) -> list[tuple[str, str, float, bool | None]]:
+    """(peer label, our label, peer seconds / our seconds, identical sets) per measured pair."""
+    seconds, labels = result["seconds"], _labels(result)
+    return [(labels[peer], labels[ours], seconds[peer] / seconds[ours],
+             result["identical_sets"].get(peer))
+            for peer, ours in PAIRS if peer in seconds and ours in seconds]
+
+
+def _targets(seconds: dict[str, float]) -> list[str]:
+    """Each speed target of the core with its measured ratio and whether it is met."""
+
+    def check(text: str, ratio: float, met: bool) -> str:
+        return f"{text} {ratio:.2f} ({'met' if met else '**not met**'})"
+
+    floor, out = seconds["floor"], []
+    if "mapie_scp" in seconds:
+        ratio = seconds["mapie_scp"] / seconds["hcp_scp"]
+        out.append(check("MAPIE / SCP ≥ 10:", ratio, ratio >= 10))
+    if "torchcp_scp" in seconds:
+        ratio = seconds["torchcp_scp"] / seconds["hcp_scp"]
+        out.append(check("TorchCP / SCP ≥ 1.5:", ratio, ratio >= 1.5))
+    for name, label in (("hcp_scp", "SCP"), ("hcp_cccp", "CCCP")):
+        ratio = seconds[name] / floor
+        out.append(check(f"{label} / floor ≤ 2:", ratio, ratio <= 2))
+    ratio = seconds["hcp_hcp"] / seconds["hcp_cccp"]
+    out.append(check("HCP / CCCP ≤ 2:", ratio, ratio <= 2))
+    return out
+
+
+def report(result: dict) -> str:
+    """The markdown section of RESULTS.md for one ``bench_core`` result dict.
+
+    Examples
+    --------
+    >>> result = {"args": {"rows": 10, "classes": 3, "repeats": 1, "alpha": 0.1,
+    ...                    "crepes_rows": 10}, "crepes_slice_rows": 10,
+    ...           "seconds": {"floor": 1.0, "hcp_scp": 2.0, "hcp_cccp": 3.0, "hcp_hcp": 4.5},
+    ...           "times": {}, "identical_sets": {}, "skipped": {}, "versions": {}}
+    >>> "HCP / CCCP ≤ 2: 1.50 (met)" in report(result)
+    True
+    """
+    args, seconds, labels = result["args"], result["seconds"], _labels(result)
+    floor = seconds["floor"]
+    # The slice rows are a different array size, so a ratio to the full-array floor means
+    # nothing; they are compared with each other below.
+    rows = [[labels[name], f"{value:.4f}",
+             "-" if name in SLICE else f"{value / floor:.2f}",
+             len(result["times"].get(name, [])) or "-"]
+            for name, value in seconds.items()]
+    lines = [
+        "### Core: fit + predict_set vs MAPIE, TorchCP, crepes (`bench_core.py`)",
+        "",
+        f"{args['rows']:,} rows × {args['classes']} classes of float32 softmax probabilities "
+        f"(class 0 = empty ≈ 90 %, two rare classes), calibrated and predicted on the same "
+        f"rows, α = {args['alpha']}; HCP: the two rare classes, α_o = {args['alpha'] / 2:g}, "
+        f"KL score. Medians of the repeats (ours and TorchCP: {args['repeats']}, MAPIE and "
+        f"crepes: {max(1, args['repeats'] // 2)}), all in one process.",
+        "",
+        markdown_table(["method", "seconds (median)", "× floor", "repeats"], rows),
+        "",
+    ]
+    for peer, ours, ratio, same in _ratio_lines(result):
+        lines.append(f"* {peer} takes **{ratio:.1f}×** the time of {ours}; "
+                     f"prediction sets: {agreement(same)}")
+    lines.append(f"* targets: {'; '.join(_targets(seconds))}")
+    for reason in dict.fromkeys(result["skipped"].values()):
+        lines.append(f"* skipped: {reason}")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse the arguments, measure, print the table and optionally write ``--json``."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rows", type=int, default=None, help="default 1,000,000")
+    parser.add_argument("--classes", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=None, help="default 7")
+    parser.add_argument("--alpha", type=float, default=0.1)
+    parser.add_argument("--crepes-rows", type=int, default=5000)
+    parser.add_argument("--quick", action="store_true", help="100,000 rows, 3 repeats")
+    parser.add_argument("--json", help="also write the measured results to this JSON file")
+    args = parser.parse_args(argv)
+    rows = args.rows or (100_000 if args.quick else 1_000_000)
+    repeats = args.repeats or (3 if args.quick else 7)
+    result = measure(rows, args.classes, repeats, args.alpha, args.crepes_rows)
+    result["args"]["quick"] = args.quick
+
+    seconds, labels = result["seconds"], _labels(result)
+    floor = seconds["floor"]
+    print(f"\n{rows:,} x {args.classes} float32, alpha={args.alpha}, median of {repeats}\n")
+    print(f"{'method':<40}{'seconds':>10}{'x floor':>10}")
+    for name, value in seconds.items():
+        ratio = "-" if name in SLICE else f"{value / floor:.2f}"
+        print(f"{labels[name].replace('`', ''):<40}{value:>10.4f}{ratio:>10}")
     print()
-    for ours_name, peer in [
-        ("hcp SCP", "MAPIE 1.x SCP"), ("hcp SCP", "TorchCP SCP"), ("hcp CCCP", "TorchCP CCCP"),
-        ("hcp SCP (slice)", f"crepes SCP ({min(args.crepes_rows, args.rows):,} rows)"),
-    ]:
-        if peer in results:
-            same = np.array_equal(sets[ours_name], sets[peer]) if peer in sets else None
-            print(f"{peer:<26} / {ours_name:<15}: {results[peer] / results[ours_name]:6.1f}x "
-                  f"slower than hcp; identical sets: {same}")
-    print(f"HCP / CCCP: {results['hcp HCP (kl)'] / results['hcp CCCP']:.2f}")
+    for peer, ours, ratio, same in _ratio_lines(result):
+        print(f"{peer:<40} / {ours:<28}: {ratio:7.1f}x slower than hcp; identical sets: {same}")
+    print(f"HCP / CCCP: {seconds['hcp_hcp'] / seconds['hcp_cccp']:.2f}")
+    for reason in result["skipped"].values():
+        print(f"skipped: {reason}")
+    if args.json:
+        write_json(args.json, result)
 
 
 if __name__ == "__main__":

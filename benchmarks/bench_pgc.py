@@ -10,7 +10,9 @@ Compares, in the same run and on the same frame:
   which is vectorized on CPU; ``ndtr`` is not and is several times slower),
 * ``binary_voxel_grid`` (the VoxFormer-style baseline).
 
-Run ``python benchmarks/bench_pgc.py`` (add ``--quick`` for a 1/4-size frame).
+Run ``python benchmarks/bench_pgc.py`` (add ``--quick`` for a 1/4-size frame, ``--json PATH``
+to write the measured numbers). ``report(result)`` turns the ``--json`` dict into the markdown
+section of ``benchmarks/RESULTS.md``.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import time
 from collections.abc import Callable
 
 import torch
+from _common import markdown_table, write_json
 
 from hcp.depth_up import binary_voxel_grid, probabilistic_voxel_grid, ray_voxel_crossings
 
@@ -147,12 +150,76 @@ def run(device: torch.device, quick: bool, repeats: int) -> dict[str, float]:
     return timings
 
 
-def main() -> None:
+def _rows(result: dict) -> list[tuple[str, dict[str, float]]]:
+    """(clock label, timings with plain keys) per device and clock, CPU time first on CPU."""
+    rows = []
+    for device, t in result["devices"].items():
+        clocks = ["_cpu", ""] if device == "cpu" else [""]
+        for clock in clocks:
+            label = {"_cpu": f"{device}, CPU time of the thread", "": f"{device}, wall"}[clock]
+            rows.append((label, {name: t[name + clock]
+                                 for name in ("pgc", "floor", "floor_erfc", "binary")}))
+    return rows
+
+
+def report(result: dict) -> str:
+    """The markdown section of RESULTS.md for one ``bench_pgc`` result dict.
+
+    Examples
+    --------
+    >>> t = {"pgc": 0.3, "floor": 0.1, "floor_erfc": 0.05, "binary": 0.03, "pixels": 4,
+    ...      "crossings": 10, "occupied": 1.0, "nonzero": 2.0}
+    >>> t.update({f"{k}_cpu": v for k, v in list(t.items())[:4]})
+    >>> result = {"args": {"quick": False, "repeats": 5, "threads": 1}, "devices": {"cpu": t},
+    ...           "grid_shape": [256, 256, 32], "voxel_size": 0.2, "frame": [376, 1241]}
+    >>> "PGC / floor **3.00×**" in report(result)
+    True
+    """
+    args = result["args"]
+    height, width = result["frame"]
+    grid = " × ".join(str(n) for n in result["grid_shape"])
+    first = next(iter(result["devices"].values()))
+    table = []
+    for label, t in _rows(result):
+        table.append([label, f"{1e3 * t['pgc']:.1f}", f"{1e3 * t['floor']:.1f}",
+                      f"{t['pgc'] / t['floor']:.2f}", f"{1e3 * t['floor_erfc']:.1f}",
+                      f"{t['pgc'] / t['floor_erfc']:.2f}", f"{1e3 * t['binary']:.1f}",
+                      f"{t['pgc'] / t['binary']:.1f}"])
+    lines = [
+        "### PGC vs binary voxelization (`bench_pgc.py`)",
+        "",
+        f"A {width} × {height} depth frame (KITTI seq-08 intrinsics"
+        f"{', halved: --quick' if args['quick'] else ''}) into a {grid} grid at "
+        f"{result['voxel_size']} m, σ̂ 0.05–2 m: {int(first['crossings']):,} ray–voxel "
+        f"crossings. {args['threads']} torch CPU thread(s); medians of {args['repeats']} "
+        f"interleaved repeats after a warm-up. The floor is one `ndtr` over the crossings plus "
+        f"one `index_add_`; the erfc floor uses `erfc` instead of `ndtr`.",
+        "",
+        markdown_table(["device / clock", "PGC ms", "floor ms", "PGC / floor", "erfc floor ms",
+                        "PGC / erfc floor", "binary ms", "PGC / binary"], table),
+        "",
+    ]
+    for label, t in _rows(result):
+        ratio = t["pgc"] / t["floor"]
+        lines.append(f"* {label}: PGC / floor **{ratio:.2f}×** (target ≤ 3: "
+                     f"{'met' if ratio <= 3 else '**not met**'}), PGC / binary "
+                     f"{t['pgc'] / t['binary']:.1f}×")
+    lines.append(f"* voxels with M_p > 0: {int(first['nonzero']):,}, with M_p > 0.5: "
+                 f"{int(first['occupied']):,} (PGC and the binary grid compute different "
+                 f"things, so there are no sets to compare)")
+    if "cuda" not in result["devices"]:
+        lines.append("* no CUDA device in this run")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse the arguments, time each device, print the table and optionally write JSON."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="half-resolution frame")
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    args = parser.parse_args()
+    parser.add_argument("--json", help="also write the measured results to this JSON file")
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
     devices = [torch.device("cpu")]
@@ -166,8 +233,10 @@ def main() -> None:
     print(f"grid {GRID_SHAPE} at {VOXEL_SIZE} m, {args.threads} CPU thread(s), "
           f"median of {args.repeats}; 'cpu/thr': CPU time of this thread, else wall time")
     print(header)
+    measured: dict[str, dict[str, float]] = {}
     for device in devices:
         t = run(device, args.quick, args.repeats)
+        measured[device.type] = t
         clocks = ["", "_cpu"] if device.type == "cpu" else [""]
         for clock in clocks:
             pgc, floor = t["pgc" + clock], t["floor" + clock]
@@ -179,6 +248,15 @@ def main() -> None:
                 f"{1e3 * binary:>11.1f}{pgc / binary:>12.1f}"
             )
     print(f"voxels with M_p > 0: {int(t['nonzero'])}, with M_p > 0.5: {int(t['occupied'])}")
+    if args.json:
+        height, width = KITTI_SIZE
+        frame = [height // 2, width // 2] if args.quick else [height, width]
+        write_json(args.json, {
+            "benchmark": "pgc",
+            "args": {"quick": args.quick, "repeats": args.repeats, "threads": args.threads},
+            "frame": frame, "grid_shape": list(GRID_SHAPE), "voxel_size": VOXEL_SIZE,
+            "devices": measured,
+        })
 
 
 if __name__ == "__main__":

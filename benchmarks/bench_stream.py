@@ -8,23 +8,31 @@ memory is measured per job:
 2. calibrates HCP with :func:`hcp.occ.fit_stream` (exact multi-pass selection),
 
 and prints wall times, the ratio, the number of passes and each job's peak RSS. Target: peak
-RSS of the calibration <= 1 GiB however many scans there are.
+RSS of the calibration <= 1 GiB however many scans there are. ``--repeats R`` runs the two
+jobs R times, alternating, and reports medians. A third job checks on the first
+``--check-scans`` scans that ``fit_stream`` gives the in-memory ``fit``'s thresholds bit for
+bit.
 
-Run: ``.venv/bin/python benchmarks/bench_stream.py [--scans 50] [--folder bench_out/stream]``
-(``--keep`` leaves the files for a rerun; they are made again if missing).
+Run: ``.venv/bin/python benchmarks/bench_stream.py [--scans 50] [--repeats 1]
+[--folder bench_out/stream] [--json PATH]`` (``--keep`` leaves the files for a rerun; they are
+made again if missing; ``--quick``: 4 scans). ``report(result)`` turns the ``--json`` dict into
+the markdown section of ``benchmarks/RESULTS.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import resource
+import statistics
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from _common import agreement, markdown_table, peak_rss_mib, write_json
 
 K = 20
 GRID = (256, 256, 32)
@@ -55,6 +63,7 @@ def make_scan(seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_folder(folder: Path, n_scans: int) -> None:
+    """Write the scans that are not in ``folder`` yet."""
     folder.mkdir(parents=True, exist_ok=True)
     from tqdm import tqdm
 
@@ -67,26 +76,36 @@ def write_folder(folder: Path, n_scans: int) -> None:
         np.save(label_path, labels)
 
 
+def _loader(folder: Path):
+    def load(i):
+        return (np.load(folder / f"{i:06d}.npy", mmap_mode="r"),
+                np.load(folder / f"{i:06d}_labels.npy"))
+
+    return load
+
+
+def _hcp_model():
+    import hcp
+
+    return hcp.HierarchicalConformalClassifier(alpha=0.1, rare_classes=[6, 7],
+                                               occupied_alpha=0.05)
+
+
 def job_read(folder: Path, n_scans: int) -> dict:
+    """The baseline: read every probability file once, whole."""
     start = time.perf_counter()
     total = 0
     for i in range(n_scans):
         total += np.load(folder / f"{i:06d}.npy").nbytes
     return {"seconds": time.perf_counter() - start, "bytes": total,
-            "peak_rss_mib": _peak_rss_mib()}
+            "peak_rss_mib": peak_rss_mib()}
 
 
 def job_calibrate(folder: Path, n_scans: int) -> dict:
-    import warnings
-
-    import hcp
+    """Exact HCP calibration with fit_stream, counting the scan reads."""
     from hcp.occ import LazyScans, fit_stream
 
-    def load(i):
-        return (np.load(folder / f"{i:06d}.npy", mmap_mode="r"),
-                np.load(folder / f"{i:06d}_labels.npy"))
-
-    scans = LazyScans(range(n_scans), load)
+    scans = LazyScans(range(n_scans), _loader(folder))
     reads = {"n": 0}
     original = scans.load
 
@@ -95,8 +114,7 @@ def job_calibrate(folder: Path, n_scans: int) -> dict:
         return original(i)
 
     scans.load = counting
-    model = hcp.HierarchicalConformalClassifier(alpha=0.1, rare_classes=[6, 7],
-                                                occupied_alpha=0.05)
+    model = _hcp_model()
     start = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
@@ -104,54 +122,177 @@ def job_calibrate(folder: Path, n_scans: int) -> dict:
     return {"seconds": time.perf_counter() - start, "scan_reads": reads["n"],
             "passes": reads["n"] / n_scans, "n_calibration": model.n_calibration_,
             "occupied_thresholds": model.occupied_thresholds_[[6, 7]].tolist(),
-            "peak_rss_mib": _peak_rss_mib()}
+            "peak_rss_mib": peak_rss_mib()}
+
+
+def job_agree(folder: Path, n_scans: int) -> dict:
+    """fit_stream over the first ``n_scans`` scans vs ``fit`` on their rows held in memory."""
+    from hcp.occ import LazyScans, fit_stream, grid_to_rows
+
+    load = _loader(folder)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        streamed = fit_stream(_hcp_model(), LazyScans(range(n_scans), load))
+        rows = [grid_to_rows(*load(i)) for i in range(n_scans)]
+        in_memory = _hcp_model().fit(np.concatenate([r.rows for r in rows]),
+                                     np.concatenate([r.labels for r in rows]))
+    names = ("occupied_thresholds_", "semantic_thresholds_")
+    same = {name: np.asarray(getattr(streamed, name)).tobytes()
+            == np.asarray(getattr(in_memory, name)).tobytes() for name in names}
+    return {"scans": n_scans, "n_calibration": int(streamed.n_calibration_),
+            "identical": same, "all_identical": all(same.values())}
 
 
 def run_job(name: str, folder: Path, n_scans: int) -> dict:
+    """Run ``job_<name>`` in a fresh Python process (so its peak RSS is its own)."""
     code = (f"import json, sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
             f"import bench_stream as b; from pathlib import Path; "
             f"print(json.dumps(b.job_{name}(Path({str(folder)!r}), {n_scans})))")
-    output = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
-                            text=True).stdout
-    return json.loads(output.strip().splitlines()[-1])
+    completed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if completed.returncode != 0:
+        sys.stderr.write(completed.stderr)
+        raise RuntimeError(f"job {name} on {n_scans} scans failed "
+                           f"(exit status {completed.returncode})")
+    return json.loads(completed.stdout.strip().splitlines()[-1])
 
 
-def _peak_rss_mib() -> float:
-    """This process's peak resident set size. /proc's VmHWM belongs to this program image;
-    getrusage's ru_maxrss would be inherited from the parent across exec on Linux."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+def measure(folder: Path, n_scans: int, repeats: int, check_scans: int) -> dict[str, Any]:
+    """Run the read and calibration jobs ``repeats`` times each (alternating, each in a fresh
+    process) and the agreement check once; return the ``--json`` dict."""
+    if repeats < 1:
+        raise ValueError(f"repeats: expected a positive integer, got {repeats}")
+    start = time.perf_counter()
+    write_folder(folder, n_scans)
+    write_seconds = time.perf_counter() - start
+    reads, calibrations = [], []
+    for _ in range(repeats):
+        reads.append(run_job("read", folder, n_scans))
+        calibrations.append(run_job("calibrate", folder, n_scans))
+    check = run_job("agree", folder, min(check_scans, n_scans)) if check_scans > 0 else None
+    last = calibrations[-1]
+    return {
+        "benchmark": "stream",
+        "args": {"scans": n_scans, "repeats": repeats, "check_scans": check_scans,
+                 "classes": K, "grid": list(GRID)},
+        "bytes": reads[-1]["bytes"],
+        "n_calibration": last["n_calibration"],
+        "passes": last["passes"],
+        "scan_reads": last["scan_reads"],
+        "occupied_thresholds": last["occupied_thresholds"],
+        "write_seconds": write_seconds,
+        "read_seconds": [r["seconds"] for r in reads],
+        "calibrate_seconds": [c["seconds"] for c in calibrations],
+        "read_peak_rss_mib": [r["peak_rss_mib"] for r in reads],
+        "calibrate_peak_rss_mib": [c["peak_rss_mib"] for c in calibrations],
+        "agreement": check,
+    }
 
 
-def main() -> None:
+def _summary(result: dict) -> dict[str, float]:
+    """Medians of the times, largest peak RSS over the runs, GiB read per pass."""
+    return {"gib": result["bytes"] / 2**30,
+            "read": statistics.median(result["read_seconds"]),
+            "calibrate": statistics.median(result["calibrate_seconds"]),
+            "read_rss": max(result["read_peak_rss_mib"]),
+            "calibrate_rss": max(result["calibrate_peak_rss_mib"])}
+
+
+def report(result: dict) -> str:
+    """The markdown section of RESULTS.md for one ``bench_stream`` result dict.
+
+    Examples
+    --------
+    >>> result = {"args": {"scans": 2, "repeats": 1, "check_scans": 0, "classes": 20,
+    ...                    "grid": [256, 256, 32]}, "bytes": 2**31, "n_calibration": 10,
+    ...           "passes": 4.0, "scan_reads": 8, "write_seconds": 1.0,
+    ...           "read_seconds": [1.0], "calibrate_seconds": [5.0],
+    ...           "read_peak_rss_mib": [100.0], "calibrate_peak_rss_mib": [400.0],
+    ...           "agreement": None}
+    >>> "calibration / read: **5.0×**" in report(result)
+    True
+    """
+    args, t = result["args"], _summary(result)
+    repeats = args["repeats"]
+    how = (f"median of {repeats} runs of each job, alternating" if repeats > 1 else
+           "**one run** of each job (each reads the whole folder)")
+    grid = " × ".join(str(n) for n in [args["classes"], *args["grid"]])
+    rss_target = "met" if t["calibrate_rss"] <= 1024 else "**not met**"
+    lines = [
+        "### Streaming: exact HCP `fit_stream` vs reading the files (`bench_stream.py`)",
+        "",
+        f"{args['scans']} scans of {grid} float16 probabilities ({t['gib']:.2f} GiB) and "
+        f"their label volumes, {result['n_calibration']:,} calibration voxels. Each job runs "
+        f"in a fresh process; peak RSS is the process's `VmHWM` (the largest over the runs); "
+        f"{how}. Writing the files took {result['write_seconds']:.0f} s (not part of either "
+        f"job).",
+        "",
+        markdown_table(["job", "seconds", "GiB/s", "peak RSS (MiB)"], [
+            ["read every probability file once (baseline)", f"{t['read']:.1f}",
+             f"{t['gib'] / t['read']:.2f}", f"{t['read_rss']:.0f}"],
+            ["HCP `fit_stream` (exact, person + bicyclist)", f"{t['calibrate']:.1f}",
+             f"{t['gib'] / t['calibrate']:.2f}", f"{t['calibrate_rss']:.0f}"],
+        ]),
+        "",
+        f"* calibration / read: **{t['calibrate'] / t['read']:.1f}×**, "
+        f"{result['passes']:g} passes over the scans "
+        f"({t['calibrate'] / result['scan_reads']:.2f} s per scan read)",
+        f"* peak RSS of the calibration ≤ 1 GiB: {rss_target} ({t['calibrate_rss']:.0f} MiB)",
+    ]
+    if repeats > 1:
+        lines.append("* every run (s): read " + ", ".join(
+            f"{v:.1f}" for v in result["read_seconds"]) + "; calibration " + ", ".join(
+            f"{v:.1f}" for v in result["calibrate_seconds"]))
+    check = result.get("agreement")
+    if check:
+        lines.append(f"* thresholds of `fit_stream` vs in-memory `fit` on the first "
+                     f"{check['scans']} scans ({check['n_calibration']:,} voxels): "
+                     f"{agreement(check['all_identical'])}")
+    else:
+        lines.append("* thresholds of `fit_stream` vs in-memory `fit`: not compared in this run")
+    lines.append("* the files sit in the page cache, so the baseline is a memory read; from a "
+                 "cold disk both would be slower and the ratio smaller")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse the arguments, run the jobs, print the table and optionally write ``--json``."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scans", type=int, default=50)
+    parser.add_argument("--scans", type=int, default=None, help="default 50 (--quick: 4)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="runs of each job; the medians are reported")
+    parser.add_argument("--check-scans", type=int, default=3,
+                        help="scans for the fit_stream == fit check (0: skip)")
     parser.add_argument("--folder", type=Path, default=Path("bench_out/stream"))
     parser.add_argument("--keep", action="store_true", help="keep the generated files")
-    args = parser.parse_args()
-    write_folder(args.folder, args.scans)
-    read = run_job("read", args.folder, args.scans)
-    calibrate = run_job("calibrate", args.folder, args.scans)
-    gib = read["bytes"] / 2**30
-    print(f"\n{args.scans} scans of {K}x{GRID[0]}x{GRID[1]}x{GRID[2]} float16 = {gib:.2f} GiB, "
-          f"{calibrate['n_calibration']:,} calibration voxels")
+    parser.add_argument("--quick", action="store_true", help="4 scans")
+    parser.add_argument("--json", help="also write the measured results to this JSON file")
+    args = parser.parse_args(argv)
+    n_scans = args.scans or (4 if args.quick else 50)
+    try:
+        result = measure(args.folder, n_scans, args.repeats, args.check_scans)
+    finally:
+        if not args.keep:
+            for path in args.folder.glob("*.npy"):
+                path.unlink()
+    result["args"]["quick"] = args.quick
+    t = _summary(result)
+    print(f"\n{n_scans} scans of {K}x{GRID[0]}x{GRID[1]}x{GRID[2]} float16 = {t['gib']:.2f} "
+          f"GiB, {result['n_calibration']:,} calibration voxels, median of {args.repeats}")
     print(f"{'job':<34}{'seconds':>10}{'GiB/s':>8}{'peak RSS MiB':>14}")
-    print(f"{'read every file once (baseline)':<34}{read['seconds']:>10.1f}"
-          f"{gib / read['seconds']:>8.2f}{read['peak_rss_mib']:>14.0f}")
-    print(f"{'HCP fit_stream (exact)':<34}{calibrate['seconds']:>10.1f}"
-          f"{gib / calibrate['seconds']:>8.2f}{calibrate['peak_rss_mib']:>14.0f}")
-    print(f"\ncalibration / read: {calibrate['seconds'] / read['seconds']:.1f}x, "
-          f"{calibrate['passes']:.0f} passes over the scans "
-          f"({calibrate['seconds'] / calibrate['scan_reads']:.2f} s per scan read); "
-          f"peak RSS {'<=' if calibrate['peak_rss_mib'] <= 1024 else '>'} 1 GiB")
-    if not args.keep:
-        for path in args.folder.glob("*.npy"):
-            path.unlink()
+    print(f"{'read every file once (baseline)':<34}{t['read']:>10.1f}"
+          f"{t['gib'] / t['read']:>8.2f}{t['read_rss']:>14.0f}")
+    print(f"{'HCP fit_stream (exact)':<34}{t['calibrate']:>10.1f}"
+          f"{t['gib'] / t['calibrate']:>8.2f}{t['calibrate_rss']:>14.0f}")
+    print(f"\ncalibration / read: {t['calibrate'] / t['read']:.1f}x, "
+          f"{result['passes']:.0f} passes over the scans "
+          f"({t['calibrate'] / result['scan_reads']:.2f} s per scan read); "
+          f"peak RSS {'<=' if t['calibrate_rss'] <= 1024 else '>'} 1 GiB")
+    if result["agreement"]:
+        check = result["agreement"]
+        print(f"fit_stream vs fit on {check['scans']} scans: identical thresholds "
+              f"{check['identical']}")
+    if args.json:
+        write_json(args.json, result)
 
 
 if __name__ == "__main__":
