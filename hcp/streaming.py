@@ -12,7 +12,7 @@ exact k-th smallest score, so the thresholds equal those of an in-memory ``fit``
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
@@ -53,24 +53,23 @@ def _check_reiterable(chunks: Any, name: str) -> None:
         )
 
 
-def _validated_chunks(chunks: Iterable, n_classes: int | None, check: bool):
-    """Yield (probabilities, labels) per chunk; checks values and labels when ``check``."""
-    for index, chunk in enumerate(chunks):
-        try:
-            probabilities, labels = chunk
-        except (TypeError, ValueError):
-            raise TypeError(f"chunks: item {index} is not a (probabilities, labels) pair") from None
-        name = f"chunk {index} probabilities"
-        probabilities = as_probability_array(probabilities, name)
-        if n_classes is not None:
-            check_n_classes(probabilities, n_classes, name)
-        if check:
-            check_probability_values(probabilities, name)
-            labels = check_labels(labels, probabilities.shape[1], probabilities.shape[0],
-                                  f"chunk {index} labels")
-        else:
-            labels = np.asarray(labels, dtype=np.int64)
-        yield probabilities, labels
+def validate_chunk(probabilities: Any, labels: Any, n_classes: int | None, check: bool,
+                   name: str, offset: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """One chunk as ``(m, K)`` float probabilities and int64 labels.
+
+    Values and labels are checked when ``check`` (the first pass of the first stage);
+    ``offset`` is the chunk's first row in the whole data, so messages give global rows.
+    """
+    probabilities = as_probability_array(probabilities, f"{name} probabilities")
+    if n_classes is not None:
+        check_n_classes(probabilities, n_classes, f"{name} probabilities")
+    if check:
+        check_probability_values(probabilities, f"{name} probabilities", offset)
+        labels = check_labels(labels, probabilities.shape[1], probabilities.shape[0],
+                              f"{name} labels")
+    else:
+        labels = np.asarray(labels, dtype=np.int64)
+    return probabilities, labels
 
 
 class _RadixSelection:
@@ -120,67 +119,127 @@ class _RadixSelection:
         chosen = self.prefix[self.active] & np.uint64(_DIGITS - 1)
         return int(histogram[np.flatnonzero(self.active), chosen.astype(np.int64)].sum())
 
-    def finish_from_candidates(self, candidates: list[list[np.ndarray]]) -> None:
+    def finish_from_candidates(self, groups: np.ndarray, scores: np.ndarray) -> None:
         for g in np.flatnonzero(self.active):
-            values = np.concatenate(candidates[g]) if candidates[g] else np.empty(0)
+            values = scores[groups == g]
             r = int(self.residual[g])
             self.result[g] = np.partition(values, r - 1)[r - 1]
         self.active[:] = False
 
+    def snapshot(self) -> _RadixSelection:
+        """A copy to ship with a pass (only what rows are matched against)."""
+        copy = _RadixSelection(self.n_groups)
+        copy.resolved = self.resolved
+        copy.prefix = self.prefix.copy()
+        copy.active = self.active.copy()
+        return copy
 
-def _histogram(selection: _RadixSelection, keys, groups) -> np.ndarray:
-    rows = selection.matching(keys, groups)
-    index = groups[rows] * _DIGITS + selection.digits(keys[rows])
-    return np.bincount(index, minlength=selection.n_groups * _DIGITS)
+
+FIRST, HISTOGRAM, COLLECT = "first", "histogram", "collect"
 
 
-def _run_stage(stage: CalibrationStage, chunks, n_classes, check: bool, max_candidates: int,
-               progress) -> int:
-    """Run one stage over the chunks; returns the number of rows seen."""
-    n_groups = stage.n_groups
-    selection = _RadixSelection(n_groups)
-    counts = np.zeros(n_groups, dtype=np.int64)
-    tally = np.zeros(stage.tally_size, dtype=np.int64) if stage.tally_size else None
-    histogram = np.zeros(n_groups * _DIGITS, dtype=np.int64)
-    selection.active[:] = True  # histogram every group in the first pass; ranks come after
-    n_rows = 0
-    for probabilities, labels in _validated_chunks(chunks, n_classes, check):
-        n_rows += probabilities.shape[0]
-        scores, groups, chunk_tally = stage.score_rows(probabilities, labels)
+class PassTask:
+    """The work one pass of one calibration stage does on one chunk of rows.
+
+    Picklable and free of shared state, so the same object runs in a loop over chunks
+    (:func:`fit_streaming`) or on Dask workers (:func:`hcp.occ.distributed.fit_dask`); the
+    partial results it returns are merged by :func:`merge_partials` in any order.
+
+    ``kind`` is ``"first"`` (rows, group counts, tally and the first-digit histogram),
+    ``"histogram"`` (the next-digit histogram of the rows still in each group's bucket) or
+    ``"collect"`` (those rows' scores and groups).
+    """
+
+    def __init__(self, stage: CalibrationStage, kind: str, selection: _RadixSelection,
+                 n_classes: int, check: bool):
+        self.stage, self.kind, self.selection = stage, kind, selection.snapshot()
+        self.n_classes, self.check = n_classes, check
+
+    def __call__(self, probabilities: Any, labels: Any, name: str, offset: int = 0) -> dict:
+        probabilities, labels = validate_chunk(probabilities, labels, self.n_classes,
+                                               self.check, name, offset)
+        scores, groups, tally = self.stage.score_rows(probabilities, labels)
         if groups is None:
             groups = np.zeros(scores.shape[0], dtype=np.int64)
-        used = groups[groups >= 0]
-        counts += np.bincount(used, minlength=n_groups)[:n_groups]
-        if tally is not None and chunk_tally is not None:
-            tally += chunk_tally
-        histogram += _histogram(selection, _keys(scores), groups)
-        progress()
+        keys = _keys(scores)
+        selection = self.selection
+        if self.kind == COLLECT:
+            rows = selection.matching(keys, groups)
+            return {"groups": groups[rows], "scores": scores[rows]}
+        n_groups = selection.n_groups
+        rows = selection.matching(keys, groups)
+        index = groups[rows] * _DIGITS + selection.digits(keys[rows])
+        partial = {"histogram": np.bincount(index, minlength=n_groups * _DIGITS)}
+        if self.kind == FIRST:
+            partial["rows"] = probabilities.shape[0]
+            used = groups[groups >= 0]
+            partial["counts"] = np.bincount(used, minlength=n_groups)[:n_groups].astype(np.int64)
+            if self.stage.tally_size:
+                partial["tally"] = (np.zeros(self.stage.tally_size, dtype=np.int64)
+                                    if tally is None else np.asarray(tally, dtype=np.int64))
+        return partial
+
+
+def merge_partials(first: dict, second: dict, in_place: bool = False) -> dict:
+    """Merge two partial results of the same pass (counts summed, candidates concatenated);
+    ``in_place`` adds into ``first``'s arrays (only when nothing else holds them)."""
+    merged = first if in_place else {}
+    for key, value in first.items():
+        other = second[key]
+        if key in ("groups", "scores"):
+            merged[key] = np.concatenate([value, other])
+        elif in_place and isinstance(value, np.ndarray):
+            value += other
+        else:
+            merged[key] = value + other
+    return merged
+
+
+def run_stage(stage: CalibrationStage, run_pass: Callable[[PassTask], dict], n_classes: int,
+              check: bool, max_candidates: int) -> int:
+    """Run one stage by exact radix selection; ``run_pass(task)`` applies ``task`` to every
+    chunk and returns the merged partials. Returns the number of rows seen."""
+    n_groups = stage.n_groups
+    selection = _RadixSelection(n_groups)
+    selection.active[:] = True  # histogram every group in the first pass; ranks come after
+    first = run_pass(PassTask(stage, FIRST, selection, n_classes, check))
+    counts = first["counts"]
+    tally = first.get("tally")
+    histogram = first["histogram"].reshape(n_groups, _DIGITS)
     ranks = stage.ranks(counts, tally)
     selection.start(counts, ranks)
     if selection.active.any():
-        selection.narrow(histogram.reshape(n_groups, _DIGITS))
+        selection.narrow(histogram)
     while selection.active.any():
-        collect = selection.bucket_sizes(histogram.reshape(n_groups, _DIGITS)) <= max_candidates
-        candidates: list[list[np.ndarray]] = [[] for _ in range(n_groups)]
-        histogram = np.zeros(n_groups * _DIGITS, dtype=np.int64)
-        for probabilities, labels in _validated_chunks(chunks, n_classes, False):
-            scores, groups, _ = stage.score_rows(probabilities, labels)
-            if groups is None:
-                groups = np.zeros(scores.shape[0], dtype=np.int64)
-            keys = _keys(scores)
-            if collect:
-                rows = selection.matching(keys, groups)
-                for g in np.unique(groups[rows]):
-                    candidates[g].append(scores[rows][groups[rows] == g])
-            else:
-                histogram += _histogram(selection, keys, groups)
-            progress()
-        if collect:
-            selection.finish_from_candidates(candidates)
+        if selection.bucket_sizes(histogram) <= max_candidates:
+            found = run_pass(PassTask(stage, COLLECT, selection, n_classes, False))
+            selection.finish_from_candidates(found["groups"], found["scores"])
         else:
-            selection.narrow(histogram.reshape(n_groups, _DIGITS))
+            found = run_pass(PassTask(stage, HISTOGRAM, selection, n_classes, False))
+            histogram = found["histogram"].reshape(n_groups, _DIGITS)
+            selection.narrow(histogram)
     stage.finish(selection.result, counts, tally)
-    return n_rows
+    return int(first["rows"])
+
+
+def check_streaming_model(model: Any, max_candidates: int) -> None:
+    """Errors shared by every out-of-memory fitting entry point."""
+    if getattr(model, "estimator", None) is not None:
+        raise ValueError("model: out-of-memory calibration takes probabilities; use "
+                         "estimator=None")
+    if max_candidates < 1:
+        raise ValueError(f"max_candidates: must be >= 1, got {max_candidates}")
+
+
+def fit_stages(model: Any, n_classes: int, run_pass: Callable[[PassTask], dict],
+               max_candidates: int) -> Any:
+    """Run all of ``model``'s calibration stages through ``run_pass``."""
+    model._start_fit(n_classes)
+    for index, stage in enumerate(model._stages(n_classes)):
+        rows = run_stage(stage, run_pass, n_classes, index == 0, max_candidates)
+        if index == 0:
+            model.n_calibration_ = rows
+    return model
 
 
 def fit_streaming(model: Any, chunks: Iterable, *, max_candidates: int = 4_000_000,
@@ -214,34 +273,44 @@ def fit_streaming(model: Any, chunks: Iterable, *, max_candidates: int = 4_000_0
     >>> bool(np.array_equal(a.thresholds_, b.thresholds_))
     True
     """
-    if getattr(model, "estimator", None) is not None:
-        raise ValueError("model: streaming calibration takes probabilities; use estimator=None")
-    if max_candidates < 1:
-        raise ValueError(f"max_candidates: must be >= 1, got {max_candidates}")
+    check_streaming_model(model, max_candidates)
     _check_reiterable(chunks, "chunks")
     # Peek at one chunk for K; the rows are counted during the first pass of the first stage.
-    first = next(iter(_validated_chunks(chunks, None, False)), None)
+    first = next(_pairs(chunks), None)
     if first is None:
         raise ValueError("chunks: no chunks to calibrate on")
-    n_classes = first[0].shape[1]
+    n_classes = as_probability_array(first[1], "chunk 0 probabilities").shape[1]
     del first
-    model._start_fit(n_classes)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(desc=description, unit="chunk")
 
-    def tick() -> None:
-        if bar is not None:
-            bar.update(1)
+    def run_pass(task: PassTask) -> dict:
+        merged: dict | None = None
+        for index, probabilities, labels in _pairs(chunks):
+            partial = task(probabilities, labels, f"chunk {index}")
+            merged = partial if merged is None else merge_partials(merged, partial, True)
+            if bar is not None:
+                bar.update(1)
+        if merged is None:
+            raise ValueError("chunks: no chunks on a later pass (the iterable must start over)")
+        return merged
 
     try:
-        for index, stage in enumerate(model._stages(n_classes)):
-            rows = _run_stage(stage, chunks, n_classes, index == 0, max_candidates, tick)
-            if index == 0:
-                model.n_calibration_ = rows
+        fit_stages(model, n_classes, run_pass, max_candidates)
     finally:
         if bar is not None:
             bar.close()
     return model
+
+
+def _pairs(chunks: Iterable):
+    """Yield (index, probabilities, labels) per chunk of a re-iterable of pairs."""
+    for index, chunk in enumerate(chunks):
+        try:
+            probabilities, labels = chunk
+        except (TypeError, ValueError):
+            raise TypeError(f"chunks: item {index} is not a (probabilities, labels) pair") from None
+        yield index, probabilities, labels

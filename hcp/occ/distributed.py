@@ -1,0 +1,554 @@
+"""Exact conformal calibration on Dask: the thresholds of an in-memory ``fit``, from a cluster.
+
+:func:`fit_dask` runs an estimator's calibration stages (:mod:`hcp.calibration`) with the exact
+radix selection of :mod:`hcp.streaming`, but each pass is a Dask computation: every block of
+rows is validated and scored where it lives and returns a small mergeable partial result — row
+and group counts plus a sparse histogram of 16-bit key digits, or, on the last pass, the few
+candidate scores left — and the partials are summed in a tree. Nothing but those partials
+travels, and since a selected threshold is the exact k-th smallest score, the fitted
+thresholds equal ``fit`` on the concatenated rows bit for bit, whatever the chunking.
+
+:func:`scan_arrays` and :func:`folder_arrays` turn voxel volumes (one ``(K, X, Y, Z)`` scan per
+Dask block, read on the workers) into the ``(n, K)`` rows, labels and valid mask that
+:func:`fit_dask` takes.
+
+Needs the ``dask`` extra (``pip install "hcp[dask]"``: ``dask[array]`` and ``distributed``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Sequence
+from os import PathLike
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+try:
+    import dask
+    import dask.array as da
+except ImportError as error:  # pragma: no cover - exercised only without the extra
+    raise ImportError(
+        "hcp.occ.distributed needs Dask: pip install 'hcp[dask]' (dask[array] and distributed)"
+    ) from error
+
+from hcp._validation import check_labels
+from hcp.alpha import argmax_error_counts
+from hcp.occ.grid import softmax
+from hcp.streaming import PassTask, check_streaming_model, fit_stages, merge_partials
+
+__all__ = ["ScanArrays", "dask_argmax_error_counts", "fit_dask", "folder_arrays",
+           "scan_arrays"]
+
+#: Partials merged per reduction task (a tree of this fan-in over the blocks).
+FAN_IN = 8
+
+
+# -- partial results on the workers --------------------------------------------------------
+def _sparse(partial: dict) -> dict:
+    """Ship a histogram as its non-zero bins: a dense one is n_groups x 65536 x 8 bytes."""
+    if "histogram" in partial:
+        dense = partial.pop("histogram")
+        bins = np.flatnonzero(dense)
+        partial["histogram"] = (dense.size, bins, dense[bins])
+    return partial
+
+
+def _dense(histogram: tuple) -> np.ndarray:
+    size, bins, counts = histogram
+    dense = np.zeros(size, dtype=np.int64)
+    dense[bins] = counts
+    return dense
+
+
+def _block_name(index: int, start: int | None, stop: int | None, masked: bool) -> str:
+    where = f"block {index}" if start is None else f"block {index}, rows {start}..{stop - 1}"
+    return f"probs ({where}{'; row numbers count its valid rows' if masked else ''})"
+
+
+def _run_block(task: PassTask, probabilities: Any, labels: Any, valid: Any, index: int,
+               start: int | None, stop: int | None) -> dict:
+    """One block's partial result (runs on a worker)."""
+    probabilities, labels = np.asarray(probabilities), np.asarray(labels)
+    if labels.shape != probabilities.shape[:1]:
+        raise ValueError(
+            f"{_block_name(index, start, stop, False)}: {probabilities.shape[0]} rows but its "
+            f"labels block has shape {labels.shape} (rows must line up)"
+        )
+    masked = False
+    if valid is not None:
+        valid = np.asarray(valid)
+        if valid.shape != labels.shape:
+            raise ValueError(
+                f"{_block_name(index, start, stop, False)}: valid block of shape {valid.shape} "
+                f"does not match the labels block of shape {labels.shape}"
+            )
+        if not valid.all():
+            probabilities, labels, masked = probabilities[valid], labels[valid], True
+    # Without a mask, error messages give global row numbers.
+    offset = 0 if masked or start is None else start
+    return _sparse(task(probabilities, labels, _block_name(index, start, stop, masked), offset))
+
+
+def _merge_many(partials: list[dict]) -> dict:
+    """Sum the partials of several blocks (runs on a worker)."""
+    # Inputs are left untouched: a scheduler may hold them for a retry.
+    rest = [{key: value for key, value in p.items() if key != "histogram"} for p in partials]
+    merged = rest[0]
+    for partial in rest[1:]:
+        merged = merge_partials(merged, partial)
+    if "histogram" in partials[0]:
+        dense = _dense(partials[0]["histogram"])
+        for partial in partials[1:]:
+            _, bins, counts = partial["histogram"]
+            dense[bins] += counts
+        merged["histogram"] = dense
+        _sparse(merged)
+    return merged
+
+
+# -- inputs --------------------------------------------------------------------------------
+def _as_dask(array: Any, name: str, row_chunks: tuple | None) -> da.Array:
+    if isinstance(array, da.Array):
+        return array
+    if hasattr(array, "__array__") or isinstance(array, list | tuple):
+        array = np.asarray(array)
+        if row_chunks is None or any(np.isnan(c) for c in row_chunks):
+            return da.from_array(array, chunks=(1 << 20,) + array.shape[1:])
+        return da.from_array(array, chunks=(row_chunks,) + array.shape[1:])
+    raise TypeError(f"{name}: expected a dask.array or numpy array, got {type(array).__name__}")
+
+
+def _aligned(probs: Any, labels: Any, valid: Any) -> tuple[da.Array, da.Array, da.Array | None]:
+    """The three arrays with the same row blocks (K in one block)."""
+    probs = _as_dask(probs, "probs", None)
+    if probs.ndim != 2:
+        raise ValueError(f"probs: expected a (n, K) array of probability rows, got shape "
+                         f"{probs.shape} (use scan_arrays / folder_arrays for volumes)")
+    if probs.numblocks[1] != 1:
+        probs = probs.rechunk({1: -1})
+    known = not any(np.isnan(c) for c in probs.chunks[0])
+    arrays = []
+    for array, name in ((labels, "labels"), (valid, "valid")):
+        if array is None:
+            arrays.append(None)
+            continue
+        array = _as_dask(array, name, probs.chunks[0])
+        if array.ndim != 1:
+            raise ValueError(f"{name}: expected shape (n,), got {array.shape}")
+        if known and not any(np.isnan(c) for c in array.chunks[0]):
+            if array.shape[0] != probs.shape[0]:
+                raise ValueError(f"{name}: {array.shape[0]} rows but probs has {probs.shape[0]}")
+            if array.chunks[0] != probs.chunks[0]:
+                array = array.rechunk((probs.chunks[0],))
+        elif array.numblocks[0] != probs.numblocks[0]:
+            raise ValueError(
+                f"{name}: with unknown chunk sizes, {name} needs as many blocks as probs "
+                f"({array.numblocks[0]} vs {probs.numblocks[0]}); call compute_chunk_sizes()"
+            )
+        arrays.append(array)
+    if valid is not None and arrays[1].dtype != bool:
+        raise TypeError(f"valid: must be boolean, got dtype {arrays[1].dtype}")
+    return probs, arrays[0], arrays[1]
+
+
+@contextlib.contextmanager
+def _scheduler(client: Any):
+    """Where to compute: ``None`` = Dask's current scheduler (the active distributed client if
+    there is one), a scheduler address string, or a ``distributed.Client``."""
+    if client is None:
+        active = _active_client()
+        if active is not None:
+            _check_workers(active)
+        yield {}
+    elif isinstance(client, str):
+        from distributed import Client
+
+        with Client(client, set_as_default=False) as connected:
+            _check_workers(connected)
+            yield {"scheduler": connected}
+    else:
+        _check_workers(client)
+        yield {"scheduler": client}
+
+
+def _active_client() -> Any:
+    try:
+        from distributed import default_client
+
+        return default_client()
+    except (ImportError, ValueError):
+        return None
+
+
+def _check_workers(client: Any) -> None:
+    """Fail fast when the workers cannot import hcp (their tasks would never deserialize)."""
+    import importlib.metadata
+
+    if not hasattr(client, "run"):
+        return
+    try:
+        client.run(importlib.metadata.version, "hcp")
+    except importlib.metadata.PackageNotFoundError:
+        raise RuntimeError(
+            "client: hcp is not installed on the Dask workers; install the same hcp version "
+            "in their environment"
+        ) from None
+
+
+class _Passes:
+    """Runs each pass of the calibration as one Dask computation over the row blocks."""
+
+    def __init__(self, probs: da.Array, labels: da.Array, valid: da.Array | None,
+                 compute: dict, bar: Any):
+        self.probs_blocks = probs.to_delayed().ravel()
+        self.label_blocks = labels.to_delayed().ravel()
+        self.valid_blocks = (None if valid is None else valid.to_delayed().ravel())
+        chunks = probs.chunks[0]
+        if any(np.isnan(c) for c in chunks):
+            self.bounds = [(None, None)] * len(chunks)
+        else:
+            stops = np.cumsum(chunks).astype(int)
+            self.bounds = list(zip(np.concatenate([[0], stops[:-1]]).tolist(), stops.tolist(),
+                                   strict=True))
+        self.compute, self.bar = compute, bar
+
+    def __call__(self, task: PassTask) -> dict:
+        shipped = dask.delayed(task, pure=False)  # one copy of the stage per pass, not per block
+        run_block, merge = dask.delayed(_run_block, pure=True), dask.delayed(_merge_many,
+                                                                              pure=True)
+        level = [
+            run_block(shipped, p, y, None if self.valid_blocks is None else self.valid_blocks[i],
+                      i, *self.bounds[i])
+            for i, (p, y) in enumerate(zip(self.probs_blocks, self.label_blocks, strict=True))
+        ]
+        while len(level) > 1:
+            level = [merge(level[i:i + FAN_IN]) for i in range(0, len(level), FAN_IN)]
+        (result,) = dask.compute(level[0], **self.compute)
+        if "histogram" in result:
+            result["histogram"] = _dense(result["histogram"])
+        if self.bar is not None:
+            self.bar.update(1)
+        return result
+
+
+def fit_dask(estimator: Any, probs: Any, labels: Any, valid: Any = None, *,
+             client: Any = None, max_candidates: int = 4_000_000, progress: bool = False):
+    """Calibrate a conformal classifier exactly on rows held in Dask arrays.
+
+    Each pass of the exact selection (2-4 per calibration stage; HCP has two stages) is one
+    Dask computation over the row blocks: workers validate and score their blocks and return
+    mergeable partials (counts and sparse digit histograms), summed in a tree. Memory per
+    worker is one block plus a ``n_groups x 65536`` histogram; the driver holds the merged
+    histogram and at most ``max_candidates`` scores.
+
+    Parameters
+    ----------
+    estimator : SplitConformalClassifier, ClassConditionalConformalClassifier or
+        HierarchicalConformalClassifier with ``estimator=None``
+    probs : dask.array of shape (n, K)
+        Probability rows (float16/32/64), chunked along rows (a chunked class axis is merged).
+        A numpy array is wrapped in 1M-row blocks.
+    labels : dask.array of shape (n,)
+        Integer labels; rechunked to the row blocks of ``probs``.
+    valid : dask.array of shape (n,) of bool, optional
+        Rows to calibrate on (e.g. ``labels != 255``); others are never read.
+    client : None, str or distributed.Client
+        ``None`` computes on Dask's current scheduler — the active ``distributed.Client`` if
+        there is one, else the local threads; a string is a scheduler address to connect to
+        for this call.
+    max_candidates : int
+        Collect the remaining candidates once at most this many are left.
+    progress : bool
+        tqdm progress over the passes.
+
+    Returns
+    -------
+    estimator
+        Fitted; thresholds equal ``estimator.fit(probs[valid], labels[valid])`` bit for bit.
+
+    Raises
+    ------
+    ValueError, TypeError
+        Bad input, raised where it is found (on a worker: Dask re-raises it here, with the
+        block and its rows in the message).
+
+    Examples
+    --------
+    >>> import dask.array as da, hcp
+    >>> rng = np.random.default_rng(0)
+    >>> P = rng.dirichlet(np.ones(4), size=3000); y = rng.integers(0, 4, 3000)
+    >>> model = fit_dask(hcp.ClassConditionalConformalClassifier(alpha=0.1),
+    ...                  da.from_array(P, chunks=(700, 4)), da.from_array(y, chunks=700))
+    >>> reference = hcp.ClassConditionalConformalClassifier(alpha=0.1).fit(P, y)
+    >>> bool(np.array_equal(model.thresholds_, reference.thresholds_))
+    True
+    """
+    check_streaming_model(estimator, max_candidates)
+    probs, labels, valid = _aligned(probs, labels, valid)
+    if probs.numblocks[0] == 0 or probs.shape[0] == 0:
+        raise ValueError("probs: no rows to calibrate on")
+    n_classes = int(probs.shape[1])
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(desc="calibrating (dask passes)", unit="pass")
+    try:
+        with _scheduler(client) as compute:
+            fit_stages(estimator, n_classes, _Passes(probs, labels, valid, compute, bar),
+                       max_candidates)
+    finally:
+        if bar is not None:
+            bar.close()
+    return estimator
+
+
+def _block_error_counts(probabilities, labels, valid, n_classes: int) -> np.ndarray:
+    probabilities, labels = np.asarray(probabilities), np.asarray(labels)
+    if valid is not None:
+        valid = np.asarray(valid)
+        probabilities, labels = probabilities[valid], labels[valid]
+    labels = check_labels(labels, n_classes, probabilities.shape[0], "labels")
+    support, errors = argmax_error_counts(probabilities, labels)
+    return np.stack([support, errors])
+
+
+def dask_argmax_error_counts(probs: Any, labels: Any, valid: Any = None, *,
+                             client: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-class rows and argmax errors of Dask rows (:func:`hcp.alpha.argmax_error_counts`
+    summed over blocks): the counts behind the λ protocol, without gathering the rows.
+
+    Examples
+    --------
+    >>> import dask.array as da
+    >>> P = np.array([[0.9, 0.1], [0.2, 0.8], [0.6, 0.4]])
+    >>> support, errors = dask_argmax_error_counts(da.from_array(P, chunks=(2, 2)),
+    ...                                            da.from_array([0, 1, 1], chunks=2))
+    >>> support.tolist(), errors.tolist()
+    ([1, 2], [0, 1])
+    """
+    probs, labels, valid = _aligned(probs, labels, valid)
+    n_classes = int(probs.shape[1])
+    count = dask.delayed(_block_error_counts, pure=True)
+    valid_blocks = (None if valid is None else valid.to_delayed().ravel())
+    level = [
+        count(p, y, None if valid_blocks is None else valid_blocks[i], n_classes)
+        for i, (p, y) in enumerate(zip(probs.to_delayed().ravel(), labels.to_delayed().ravel(),
+                                       strict=True))
+    ]
+    total = dask.delayed(sum, pure=True)
+    while len(level) > 1:
+        level = [total(level[i:i + FAN_IN]) for i in range(0, len(level), FAN_IN)]
+    with _scheduler(client) as compute:
+        (result,) = dask.compute(level[0], **compute)
+    return result[0].astype(np.int64), result[1].astype(np.int64)
+
+
+# -- voxel volumes ----------------------------------------------------------------------------
+class _Shipped:
+    """A user callable that travels as cloudpickle bytes and is unpickled inside the task.
+
+    Distributed unpickles a task's arguments before running it; a callable the worker cannot
+    import there (defined in a script or test module) then kills the worker in a loop and
+    the computation never ends. Unpickled inside the task, the failure is an ordinary task
+    error that reaches the caller.
+    """
+
+    def __init__(self, function: Callable, name: str):
+        self.function, self.name, self.payload = function, name, None
+
+    def __getstate__(self) -> dict:
+        import cloudpickle
+
+        # A copy unpickled on a worker may be shipped on again: keep the original bytes.
+        payload = self.payload if self.payload is not None else cloudpickle.dumps(self.function)
+        return {"name": self.name, "payload": payload}
+
+    def __setstate__(self, state: dict) -> None:
+        self.function, self.name, self.payload = None, state["name"], state["payload"]
+
+    def __call__(self, *args: Any) -> Any:
+        if self.function is None:
+            import cloudpickle
+
+            try:
+                self.function = cloudpickle.loads(self.payload)
+            except Exception as error:
+                raise RuntimeError(
+                    f"{self.name}: could not be unpickled on a Dask worker ({error}); define "
+                    "it in a module the workers can import"
+                ) from None
+        return self.function(*args)
+
+
+class ScanArrays(NamedTuple):
+    """Rows of many scans as Dask arrays, one block per scan (what :func:`fit_dask` takes).
+
+    Attributes
+    ----------
+    probs : dask.array of shape (n_scans * X * Y * Z, K)
+        Probability rows in C order of the grid.
+    labels : dask.array of shape (n,)
+        Labels (``ignore_index`` where not calibrated on).
+    valid : dask.array of shape (n,) of bool
+        ``labels != ignore_index``, and the scan's valid mask when it has one.
+    grid_shape : tuple
+        ``(X, Y, Z)`` of every scan.
+    """
+
+    probs: da.Array
+    labels: da.Array
+    valid: da.Array
+    grid_shape: tuple
+
+
+def _scan_rows(load: Callable, item: Any, index: int, n_classes: int, grid_shape: tuple,
+               logits: bool, ignore_index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Load one scan on a worker and lay it out as rows, labels and a valid mask."""
+    scan = load(item)
+    if not isinstance(scan, tuple | list) or len(scan) not in (2, 3):
+        raise TypeError(f"scan {index}: load must return (probs, labels) or (probs, labels, "
+                        "valid)")
+    volume, labels = np.asarray(scan[0]), np.asarray(scan[1])
+    if volume.shape != (n_classes, *grid_shape):
+        raise ValueError(f"scan {index}: probabilities of shape {volume.shape}, expected "
+                         f"{(n_classes, *grid_shape)} like the first scan")
+    if labels.shape != grid_shape:
+        raise ValueError(f"scan {index}: labels of shape {labels.shape}, expected {grid_shape}")
+    if logits:
+        volume = softmax(volume, axis=0)
+    rows = np.ascontiguousarray(volume.reshape(n_classes, -1).T)
+    labels = labels.reshape(-1).astype(np.int64)
+    valid = labels != ignore_index
+    if len(scan) == 3 and scan[2] is not None:
+        mask = np.asarray(scan[2])
+        if mask.shape != grid_shape:
+            raise ValueError(f"scan {index}: valid mask of shape {mask.shape}, expected "
+                             f"{grid_shape}")
+        valid &= mask.reshape(-1).astype(bool)
+    return rows, labels, valid
+
+
+def scan_arrays(items: Sequence, load: Callable[[Any], tuple], *, logits: bool = False,
+                ignore_index: int = 255) -> ScanArrays:
+    """Dask arrays of the rows of many voxel scans, each scan read by ``load`` on a worker.
+
+    Parameters
+    ----------
+    items : sequence
+        One entry per scan (e.g. a pair of paths), handed to ``load``.
+    load : callable
+        ``load(item)`` returns ``(probs (K, X, Y, Z), labels (X, Y, Z))`` or
+        ``(probs, labels, valid)``; it runs on the workers (so it must be picklable and the
+        files readable there). The first scan is also read here, for ``K`` and the grid.
+    logits : bool
+        The volumes hold logits: a softmax over classes is applied on the worker.
+    ignore_index : int
+        Label of voxels never calibrated on.
+
+    Returns
+    -------
+    ScanArrays
+        ``probs`` (dtype of the first scan; float32 after a softmax of float16), ``labels``,
+        ``valid``, ``grid_shape``. Pass ``*arrays[:3]`` to :func:`fit_dask`.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> scans = [(rng.dirichlet(np.ones(3), size=(4, 4, 2)).transpose(3, 0, 1, 2),
+    ...           rng.integers(0, 3, size=(4, 4, 2))) for _ in range(3)]
+    >>> arrays = scan_arrays(range(3), lambda i: scans[i])
+    >>> arrays.probs.shape, arrays.probs.numblocks
+    ((96, 3), (3, 1))
+    """
+    items = list(items)
+    if not items:
+        raise ValueError("items: no scans")
+    first = load(items[0])
+    volume = np.asarray(first[0]) if isinstance(first, tuple | list) else None
+    if volume is None or volume.ndim != 4:
+        raise ValueError("load: the first scan's probabilities must be a (K, X, Y, Z) array")
+    n_classes, grid_shape = int(volume.shape[0]), tuple(int(s) for s in volume.shape[1:])
+    dtype = softmax(volume[:, :1, :1, :1], axis=0).dtype if logits else volume.dtype
+    del first, volume
+    n_voxels = int(np.prod(grid_shape))
+    read = dask.delayed(_scan_rows, pure=True, nout=3)
+    shipped = dask.delayed(_Shipped(load, "load"), pure=False)
+    probs, labels, valid = [], [], []
+    for index, item in enumerate(items):
+        rows, scan_labels, scan_valid = read(shipped, item, index, n_classes, grid_shape, logits,
+                                             ignore_index)
+        probs.append(da.from_delayed(rows, shape=(n_voxels, n_classes), dtype=dtype))
+        labels.append(da.from_delayed(scan_labels, shape=(n_voxels,), dtype=np.int64))
+        valid.append(da.from_delayed(scan_valid, shape=(n_voxels,), dtype=bool))
+    return ScanArrays(da.concatenate(probs), da.concatenate(labels), da.concatenate(valid),
+                      grid_shape)
+
+
+class _FolderLoader:
+    """Picklable loader of one (probability file, label file) pair."""
+
+    def __init__(self, logits: bool):
+        self.logits = logits
+
+    def __call__(self, item: tuple) -> tuple[np.ndarray, np.ndarray]:
+        from hcp.occ.datasets.model_outputs import read_probabilities
+        from hcp.occ.datasets.semantickitti import read_labels
+
+        scan_id, prob_path, label_path = item
+        probs = read_probabilities(prob_path, logits=True if self.logits else None)
+        suffix = Path(label_path).suffix
+        if suffix == ".label":
+            labels = read_labels(label_path)
+        elif suffix == ".npy":
+            labels = np.load(label_path)
+        elif suffix == ".npz":
+            with np.load(label_path) as stored:
+                if len(stored.files) != 1:
+                    raise ValueError(f"scan {scan_id}: label file {label_path} holds "
+                                     f"{len(stored.files)} arrays, expected one")
+                labels = stored[stored.files[0]]
+        else:
+            raise ValueError(f"scan {scan_id}: label file {label_path} is not .npy, .npz or "
+                             ".label")
+        if probs.shape[1:] != labels.shape:
+            raise ValueError(f"scan {scan_id}: probabilities {prob_path} have grid "
+                             f"{probs.shape[1:]} but labels {label_path} have {labels.shape}")
+        return probs, labels
+
+
+def folder_arrays(prob_folder: str | PathLike, label_folder: str | PathLike, *,
+                  prob_pattern: str = "*.npy", label_pattern: str = "*.npy",
+                  recursive: bool = False, logits: bool = False,
+                  ignore_index: int = 255) -> ScanArrays:
+    """Dask arrays of the rows of a folder of ``(K, X, Y, Z)`` ``.npy`` volumes and their labels.
+
+    Files are paired by scan id (:func:`hcp.occ.datasets.pair_scans`); labels may be ``.npy``
+    / ``.npz`` ``(X, Y, Z)`` class indices or SemanticKITTI ``.label`` files. Each scan is one
+    block, read on the worker (memory-mapped for ``.npy``).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> rng = np.random.default_rng(0)
+    >>> with tempfile.TemporaryDirectory() as root:
+    ...     for name in ("probs", "labels"):
+    ...         Path(root, name).mkdir()
+    ...     for scan in ("000000", "000001"):
+    ...         volume = rng.dirichlet(np.ones(3), size=(4, 4, 2)).transpose(3, 0, 1, 2)
+    ...         np.save(Path(root, "probs", scan + ".npy"), volume.astype(np.float32))
+    ...         np.save(Path(root, "labels", scan + ".npy"), rng.integers(0, 3, (4, 4, 2)))
+    ...     arrays = folder_arrays(Path(root, "probs"), Path(root, "labels"))
+    ...     int(arrays.valid.sum().compute())
+    64
+    """
+    from hcp.occ.datasets.model_outputs import pair_scans
+
+    pairs = pair_scans(prob_folder, label_folder, prob_pattern=prob_pattern,
+                       label_pattern=label_pattern, recursive=recursive)
+    if not pairs:
+        raise ValueError(f"prob_folder: no files matching {prob_pattern!r} in {prob_folder}")
+    return scan_arrays(pairs, _FolderLoader(logits), logits=False, ignore_index=ignore_index)

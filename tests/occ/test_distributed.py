@@ -1,0 +1,269 @@
+"""fit_dask: bit-identical thresholds on a real 2-process LocalCluster, clear worker errors."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from rowdata import make_rows
+
+da = pytest.importorskip("dask.array")
+distributed = pytest.importorskip("distributed")
+
+from hcp import (  # noqa: E402
+    ClassConditionalConformalClassifier,
+    HierarchicalConformalClassifier,
+    SplitConformalClassifier,
+)
+from hcp.alpha import argmax_error_counts  # noqa: E402
+from hcp.occ import fit_stream  # noqa: E402
+from hcp.occ.distributed import (  # noqa: E402
+    dask_argmax_error_counts,
+    fit_dask,
+    folder_arrays,
+    scan_arrays,
+)
+
+MODELS = {
+    "scp": lambda: SplitConformalClassifier(alpha=0.1),
+    "scp-aps": lambda: SplitConformalClassifier(alpha=0.2, score="aps"),
+    "cccp": lambda: ClassConditionalConformalClassifier(alpha=np.linspace(0.05, 0.3, 6)),
+    "hcp-kl": lambda: HierarchicalConformalClassifier(alpha=0.15, rare_classes=[4, 5],
+                                                      occupied_alpha=0.1),
+    "hcp-lac": lambda: HierarchicalConformalClassifier(alpha=0.15, rare_classes=[5],
+                                                       occupied_alpha=0.05,
+                                                       geometric_score="lac"),
+}
+# A fit through a worker must not hang a test run: every distributed call gets a deadline.
+DEADLINE_S = 120
+
+
+@pytest.fixture(scope="module")
+def client():
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                       dashboard_address=None)
+    connected = distributed.Client(cluster, set_as_default=False)
+    yield connected
+    connected.close()
+    cluster.close()
+
+
+def with_deadline(function, *args, **kwargs):
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        return pool.submit(function, *args, **kwargs).result(timeout=DEADLINE_S)
+
+
+def uneven_blocks(n: int, seed: int) -> tuple[int, ...]:
+    cuts = np.sort(np.random.default_rng(seed).choice(np.arange(1, n), 5, replace=False))
+    return tuple(np.diff(np.r_[0, cuts, n]).tolist())
+
+
+def fitted_json(model) -> str:
+    return model.to_json()
+
+
+@pytest.mark.filterwarnings("ignore:class .* is unattainable:UserWarning")
+@pytest.mark.parametrize("name", list(MODELS))
+@pytest.mark.parametrize("dtype", [np.float16, np.float32])
+def test_cluster_fit_equals_in_memory_bit_for_bit(client, name, dtype):
+    p, y = make_rows(6000, 6, seed=31, rare=[4, 5], empty_share=0.8, dtype=dtype)
+    # Sorted labels: the first blocks hold only class 0, so most blocks miss some class.
+    order = np.argsort(y, kind="stable")
+    p, y = p[order], y[order]
+    blocks = uneven_blocks(len(y), seed=5)
+    probs = da.from_array(p, chunks=(blocks, 6))
+    labels = da.from_array(y, chunks=(blocks,))
+    for max_candidates in (1, 4_000_000):  # 1: every digit pass runs on the cluster
+        ours = with_deadline(fit_dask, MODELS[name](), probs, labels, client=client,
+                             max_candidates=max_candidates)
+        reference = MODELS[name]().fit(p, y)
+        assert fitted_json(ours) == fitted_json(reference)
+        assert np.array_equal(ours.predict_set(p), reference.predict_set(p))
+
+
+def test_valid_mask_and_scheduler_address(client):
+    p, y = make_rows(4000, 6, seed=32, rare=[5], empty_share=0.7, dtype=np.float32)
+    valid = np.random.default_rng(0).random(4000) < 0.6
+    y_stored = np.where(valid, y, 255)  # invalid rows hold a label no class has
+    model = with_deadline(
+        fit_dask, ClassConditionalConformalClassifier(alpha=0.1),
+        da.from_array(p, chunks=(900, 6)), da.from_array(y_stored, chunks=1100),
+        da.from_array(valid, chunks=700), client=client.scheduler.address,
+    )
+    reference = ClassConditionalConformalClassifier(alpha=0.1).fit(p[valid], y[valid])
+    assert fitted_json(model) == fitted_json(reference)
+    assert model.n_calibration_ == int(valid.sum())
+
+
+def test_unknown_chunk_sizes_and_class_axis_chunks():
+    p, y = make_rows(3000, 6, seed=33, dtype=np.float32)
+    keep = np.random.default_rng(1).random(3000) < 0.5
+    probs = da.from_array(p, chunks=(700, 3))[da.from_array(keep, chunks=700)]
+    labels = da.from_array(y, chunks=700)[da.from_array(keep, chunks=700)]
+    assert np.isnan(probs.shape[0])
+    model = fit_dask(SplitConformalClassifier(alpha=0.1), probs, labels)
+    assert fitted_json(model) == fitted_json(SplitConformalClassifier(alpha=0.1).fit(
+        p[keep], y[keep]))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(20, 400), block=st.integers(1, 150), seed=st.integers(0, 10_000),
+       alpha=st.sampled_from([0.05, 0.1, 0.3]))
+def test_any_chunking_gives_the_in_memory_thresholds(n, block, seed, alpha):
+    p, y = make_rows(n, 4, seed=seed, dtype=np.float16)
+    p[: n // 3] = p[0]  # ties across blocks
+    y[: n // 3] = y[0]
+    model = fit_dask(ClassConditionalConformalClassifier(alpha=alpha),
+                     da.from_array(p, chunks=(block, 4)), da.from_array(y, chunks=block),
+                     max_candidates=3)
+    reference = ClassConditionalConformalClassifier(alpha=alpha).fit(p, y)
+    assert fitted_json(model) == fitted_json(reference)
+
+
+def test_numpy_inputs_are_wrapped():
+    p, y = make_rows(500, 4, seed=34)
+    model = fit_dask(SplitConformalClassifier(alpha=0.1), p, y)
+    assert model.threshold_ == SplitConformalClassifier(alpha=0.1).fit(p, y).threshold_
+
+
+# -- worker-side errors -------------------------------------------------------------------
+def test_worker_error_names_block_and_row(client):
+    p, y = make_rows(3000, 6, seed=35, dtype=np.float32)
+    p[2345, 1] = np.nan
+    with pytest.raises(ValueError, match=r"block 3, rows 2100\.\.2799.*non-finite.*row 2345"):
+        with_deadline(fit_dask, SplitConformalClassifier(alpha=0.1),
+                      da.from_array(p, chunks=(700, 6)), da.from_array(y, chunks=700),
+                      client=client)
+
+
+def test_worker_label_error_surfaces(client):
+    p, y = make_rows(3000, 6, seed=36, dtype=np.float32)
+    y[10] = 6
+    with pytest.raises(ValueError, match=r"block 0.*labels.*6"):
+        with_deadline(fit_dask, ClassConditionalConformalClassifier(alpha=0.1),
+                      da.from_array(p, chunks=(700, 6)), da.from_array(y, chunks=700),
+                      client=client)
+
+
+def test_worker_file_error_surfaces(client, tmp_path):
+    for name in ("probs", "labels"):
+        (tmp_path / name).mkdir()
+    for scan in ("000000", "000001"):
+        np.save(tmp_path / "probs" / f"{scan}.npy", np.full((2, 2, 2, 1), 0.5))
+        np.save(tmp_path / "labels" / f"{scan}.npy", np.zeros((2, 2, 1), dtype=np.uint8))
+    arrays = folder_arrays(tmp_path / "probs", tmp_path / "labels")
+    (tmp_path / "probs" / "000001.npy").unlink()  # gone before the workers read it
+    with pytest.raises(FileNotFoundError, match="000001.npy"):
+        with_deadline(fit_dask, SplitConformalClassifier(alpha=0.1), *arrays[:3],
+                      client=client)
+
+
+class _LoaderOnlyHere:
+    """Defined in a test module the worker processes cannot import."""
+
+    def __call__(self, index):
+        return np.full((2, 2, 2, 1), 0.5), np.zeros((2, 2, 1), dtype=np.int64)
+
+
+def test_loader_the_workers_cannot_import_is_an_error_not_a_hang(client):
+    arrays = scan_arrays(range(2), _LoaderOnlyHere())
+    with pytest.raises(RuntimeError, match="load: could not be unpickled on a Dask worker"):
+        with_deadline(fit_dask, SplitConformalClassifier(alpha=0.1), *arrays[:3],
+                      client=client)
+
+
+# -- bad input raised before any work -------------------------------------------------------
+def test_bad_inputs():
+    p, y = make_rows(100, 4, seed=37)
+    probs, labels = da.from_array(p, chunks=(30, 4)), da.from_array(y, chunks=30)
+    with pytest.raises(ValueError, match="probs: expected a \\(n, K\\)"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), probs[:, 0], labels)
+    with pytest.raises(ValueError, match="labels: 99 rows but probs has 100"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), probs, labels[:99])
+    with pytest.raises(TypeError, match="valid: must be boolean"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), probs, labels, labels)
+    with pytest.raises(ValueError, match="labels: expected shape"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), probs, probs)
+    with pytest.raises(TypeError, match="probs: expected a dask.array"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), "rows", labels)
+    with pytest.raises(ValueError, match="estimator=None"):
+        fit_dask(SplitConformalClassifier(estimator=object(), alpha=0.1), probs, labels)
+    with pytest.raises(ValueError, match="max_candidates"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), probs, labels, max_candidates=0)
+    with pytest.raises(ValueError, match="no rows"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), probs[:0], labels[:0])
+    finer = da.from_array(y, chunks=20)  # 5 blocks against the 4 of probs
+    with pytest.raises(ValueError, match="as many blocks as probs"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), probs[probs[:, 0] >= 0],
+                 finer[finer >= 0])
+
+
+# -- scans and folders ----------------------------------------------------------------------
+def make_scans(n_scans: int, seed: int, dtype=np.float32):
+    rng = np.random.default_rng(seed)
+    scans = []
+    for _ in range(n_scans):
+        probs, labels = make_rows(6 * 5 * 4, 5, seed=int(rng.integers(1 << 30)), rare=[4],
+                                  empty_share=0.7, dtype=dtype)
+        labels = labels.copy()
+        labels[rng.random(labels.size) < 0.1] = 255
+        scans.append((probs.T.reshape(5, 6, 5, 4).copy(), labels.reshape(6, 5, 4)))
+    return scans
+
+
+@pytest.mark.filterwarnings("ignore:class .* is unattainable:UserWarning")
+def test_folder_of_volumes_matches_fit_stream(client, tmp_path):
+    scans = make_scans(4, seed=38, dtype=np.float16)
+    (tmp_path / "probs").mkdir()
+    (tmp_path / "labels").mkdir()
+    for index, (probs, labels) in enumerate(scans):
+        np.save(tmp_path / "probs" / f"{index:06d}.npy", probs)
+        np.save(tmp_path / "labels" / f"{index:06d}.npy", labels.astype(np.uint8))
+    arrays = folder_arrays(tmp_path / "probs", tmp_path / "labels")
+    assert arrays.probs.numblocks == (4, 1) and arrays.grid_shape == (6, 5, 4)
+
+    def make():
+        return HierarchicalConformalClassifier(alpha=0.2, rare_classes=[4], occupied_alpha=0.1)
+
+    ours = with_deadline(fit_dask, make(), *arrays[:3], client=client)
+    assert fitted_json(ours) == fitted_json(fit_stream(make(), scans))
+
+
+def test_scan_arrays_with_valid_masks_and_logits():
+    scans = make_scans(3, seed=39)
+    rng = np.random.default_rng(2)
+    logit_scans = [(np.log(probs.astype(np.float64)), labels, rng.random(labels.shape) < 0.8)
+                   for probs, labels in scans]
+    arrays = scan_arrays(range(3), logit_scans.__getitem__, logits=True)
+    ours = fit_dask(SplitConformalClassifier(alpha=0.1), *arrays[:3])
+    reference = fit_stream(SplitConformalClassifier(alpha=0.1), logit_scans, logits=True)
+    assert fitted_json(ours) == fitted_json(reference)
+
+
+def test_scan_arrays_rejects_mismatched_scans():
+    scans = make_scans(2, seed=40)
+    scans[1] = (scans[1][0][:, :5], scans[1][1][:5])
+    arrays = scan_arrays(range(2), scans.__getitem__)
+    with pytest.raises(ValueError, match=r"scan 1: probabilities of shape \(5, 5, 5, 4\)"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), *arrays[:3])
+    with pytest.raises(ValueError, match="items: no scans"):
+        scan_arrays([], scans.__getitem__)
+
+
+def test_dask_argmax_error_counts_match_in_memory():
+    p, y = make_rows(2500, 6, seed=41, dtype=np.float32)
+    valid = np.random.default_rng(3).random(2500) < 0.7
+    support, errors = dask_argmax_error_counts(
+        da.from_array(p, chunks=(600, 6)), da.from_array(np.where(valid, y, 255), chunks=600),
+        da.from_array(valid, chunks=600))
+    expected = argmax_error_counts(p[valid], y[valid])
+    assert support.tolist() == expected[0].tolist() and errors.tolist() == expected[1].tolist()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match="labels"):
+            dask_argmax_error_counts(da.from_array(p, chunks=(600, 6)),
+                                     da.from_array(np.where(valid, y, 255), chunks=600))
