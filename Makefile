@@ -31,13 +31,12 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check hcp tests benchmarks
 
+# Every benchmark (core, stream, dask, pgc, demo), then benchmarks/RESULTS.md; exits non-zero
+# if any failed (its error is in RESULTS.md). About 15 minutes on an idle 2-core machine.
 bench: $(PEERS)
-	$(PY) benchmarks/bench_core.py
+	$(PY) -m benchmarks
 
-bench-all: $(PEERS)
-	$(PY) benchmarks/bench_core.py
-	$(PY) benchmarks/bench_pgc.py
-	$(PY) benchmarks/bench_stream.py
+bench-all: bench
 
 demo: $(STAMP)
 	$(VENV)/bin/hcp demo --out demo_out

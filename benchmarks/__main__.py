@@ -29,9 +29,8 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 BENCHMARK_DIR = Path(__file__).resolve().parent
 REPOSITORY = BENCHMARK_DIR.parent
@@ -95,7 +94,6 @@ class Outcome:
     result: dict | None = None
     error: str | None = None
     stderr_tail: str = ""
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -146,7 +144,7 @@ def run_benchmark(benchmark: Benchmark, quick: bool, json_path: Path,
     seconds = time.perf_counter() - start
     outcome = Outcome(benchmark, command, seconds, returncode, stderr_tail=_tail_text(tail))
     if returncode is None:
-        outcome.error = f"killed after the {timeout:.0f} s timeout"
+        outcome.error = f"killed after the {timeout:g} s timeout"
     elif returncode != 0:
         outcome.error = f"exit status {returncode}"
     else:

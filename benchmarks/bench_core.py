@@ -20,8 +20,6 @@ from typing import Any
 import numpy as np
 from _common import agreement, markdown_table, median_time, package_version, write_json
 
-import hcp
-
 #: Display names of the measured methods, in table order. ``{m}`` is the crepes slice size.
 LABELS = {
     "floor": "floor: `P.argmax(1)`",
@@ -109,6 +107,8 @@ def measure(rows: int, classes: int, repeats: int, alpha: float,
     TorchCP, about half as many for MAPIE and crepes, which are slower); ``identical_sets``
     says, per peer, whether its sets equal ours element for element.
     """
+    import hcp  # here, so that importing this module for report() stays cheap
+
     P, y = make_probabilities(rows, classes)
     k = classes
     seconds: dict[str, float] = {}

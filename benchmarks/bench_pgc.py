@@ -22,11 +22,14 @@ import math
 import statistics
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-import torch
 from _common import markdown_table, write_json
 
-from hcp.depth_up import binary_voxel_grid, probabilistic_voxel_grid, ray_voxel_crossings
+# torch is imported where it is used, so that importing this module for report() (the
+# benchmark runner and its test) stays cheap.
+if TYPE_CHECKING:
+    import torch
 
 #: KITTI odometry sequence 08, camera 2 (P2).
 KITTI_INTRINSICS = (707.0912, 707.0912, 601.8873, 183.1104)
@@ -42,6 +45,8 @@ def camera_to_velodyne() -> torch.Tensor:
     The camera sits 0.27 m ahead of and 0.08 m below the sensor, i.e. about 1.65 m above the
     ground, which is near z = -1.73 m in the grid (velodyne) frame.
     """
+    import torch
+
     transform = torch.eye(4, dtype=torch.float64)
     transform[:3, :3] = torch.tensor(
         [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64
@@ -58,6 +63,8 @@ def synthetic_frame(
     sigma grows with depth from 0.05 m (at 2 m) to 2 m (at 50 m), times a random factor in
     [0.75, 1.25], then clipped to [0.05, 2].
     """
+    import torch
+
     fx, fy, cx, cy = intrinsics
     generator = torch.Generator().manual_seed(seed)
     rows = torch.arange(height, dtype=torch.float64)[:, None]
@@ -104,6 +111,11 @@ def interleaved_medians(
 
 
 def run(device: torch.device, quick: bool, repeats: int) -> dict[str, float]:
+    """Medians of PGC, its two floors and the binary grid on one frame, plus its sizes."""
+    import torch
+
+    from hcp.depth_up import binary_voxel_grid, probabilistic_voxel_grid, ray_voxel_crossings
+
     height, width = KITTI_SIZE
     fx, fy, cx, cy = KITTI_INTRINSICS
     if quick:
@@ -220,6 +232,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--json", help="also write the measured results to this JSON file")
     args = parser.parse_args(argv)
+    import torch
+
     torch.set_num_threads(args.threads)
 
     devices = [torch.device("cpu")]
