@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import warnings
 from collections.abc import Callable, Sequence
@@ -323,8 +324,71 @@ def _build_estimator(args, fit_alpha, empty_class: int, names, n_classes: int):
     )
 
 
+class _DaskEngine:
+    """Calibration on Dask (``--dask-local N`` / ``--dask-scheduler ADDRESS``): the scans become
+    Dask arrays read by the workers, and the λ counts and the exact fit run there."""
+
+    def __init__(self, args: argparse.Namespace):
+        if args.dask_local is not None and args.dask_local < 1:
+            raise CommandError(f"--dask-local: needs at least 1 worker, got {args.dask_local}")
+        try:
+            import distributed
+
+            from hcp.occ import distributed as hcp_distributed
+        except ImportError:
+            option = "--dask-local" if args.dask_local is not None else "--dask-scheduler"
+            raise CommandError(f"{option}: needs Dask; pip install 'hcp[dask]'") from None
+        self.module = hcp_distributed
+        self.cluster = None
+        if args.dask_local is not None:
+            # Worker failures come back as this command's one-line error; the cluster's own
+            # logging of them would repeat it with tracebacks.
+            self.cluster = distributed.LocalCluster(
+                n_workers=args.dask_local, threads_per_worker=1, processes=True,
+                dashboard_address=None, silence_logs=logging.CRITICAL,
+            )
+            self.client = distributed.Client(self.cluster, set_as_default=False)
+            self.description = f"dask, {args.dask_local} local worker process(es)"
+        else:
+            try:
+                self.client = distributed.Client(args.dask_scheduler, set_as_default=False,
+                                                 timeout=30)
+            except OSError as error:
+                raise CommandError(
+                    f"--dask-scheduler: cannot reach {args.dask_scheduler} ({error})"
+                ) from None
+            self.description = f"dask, scheduler {args.dask_scheduler}"
+        self.arrays: Any = None
+
+    def load(self, pairs, loader) -> None:
+        self.arrays = self.module.scan_arrays(pairs, loader)
+
+    def argmax_error_counts(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.module.dask_argmax_error_counts(*self.arrays[:3], client=self.client)
+
+    def fit(self, estimator, progress: bool):
+        return self.module.fit_dask(estimator, *self.arrays[:3], client=self.client,
+                                    progress=progress)
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     _check_method_options(args)
+    engine = None
+    if args.dask_local is not None or args.dask_scheduler is not None:
+        engine = _DaskEngine(args)
+    try:
+        return _calibrate(args, engine)
+    finally:
+        if engine is not None:
+            engine.close()
+
+
+def _calibrate(args: argparse.Namespace, engine: _DaskEngine | None) -> int:
     if args.alpha is not None:
         alpha = _parse_alpha(args.alpha, "--alpha")
     else:
@@ -341,6 +405,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     if not 0 <= empty_class < n_classes:
         raise CommandError(f"--empty-class: {empty_class} is outside 0..{n_classes - 1}")
     names = _class_names(args.format, n_classes)
+    if engine is not None:
+        engine.load(pairs, scans.load)
 
     protocol: dict[str, Any]
     if args.alpha is not None:
@@ -348,7 +414,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         target_alpha = np.full(n_classes, alpha)
         protocol = {"kind": "fixed", "alpha": alpha}
     else:
-        support, errors = argmax_error_counts(scans, ids, progress)
+        if engine is None:
+            support, errors = argmax_error_counts(scans, ids, progress)
+        else:
+            support, errors = engine.argmax_error_counts()
         target_alpha = scaled_error_alpha_from_counts(support, errors, scale, MIN_ALPHA)
         protocol = {
             "kind": "lambda", "lambda": scale, "min_alpha": MIN_ALPHA,
@@ -370,7 +439,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             )
 
     estimator = _build_estimator(args, fit_alpha, empty_class, names, n_classes)
-    model = fit_stream(estimator, scans, progress=progress)
+    if engine is None:
+        model = fit_stream(estimator, scans, progress=progress)
+    else:
+        model = engine.fit(estimator, progress)
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -382,6 +454,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         "format": CONFIG_FORMAT, "version": CONFIG_VERSION, "calibration": out.name,
         "method": args.method, "data_format": args.format, "logits": bool(args.logits),
         "probs": str(args.probs), "labels": str(args.labels),
+        "engine": "stream (one process)" if engine is None else engine.description,
         "n_scans": len(pairs), "n_classes": n_classes, "n_calibration_rows":
         int(model.n_calibration_), "empty_class": empty_class, "class_names": names,
         "alpha_protocol": protocol, "target_alpha": _finite_or_none(targets),
@@ -798,6 +871,13 @@ def build_parser() -> argparse.ArgumentParser:
                            help="index of the empty class (default: the format's, 0 or 17)")
     calibrate.add_argument("--out", default="calib.json", metavar="FILE",
                            help="calibration JSON to write (default calib.json)")
+    engine = calibrate.add_mutually_exclusive_group()
+    engine.add_argument("--dask-local", type=int, metavar="N",
+                        help="calibrate on a local Dask cluster of N worker processes "
+                             "(needs hcp[dask]); same thresholds as without")
+    engine.add_argument("--dask-scheduler", metavar="ADDRESS",
+                        help="calibrate on a running Dask cluster, e.g. tcp://10.0.0.5:8786; "
+                             "the workers must read the same paths")
     calibrate.set_defaults(run=_cmd_calibrate)
 
     predict = commands.add_parser(

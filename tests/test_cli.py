@@ -534,3 +534,50 @@ def test_occupancy_guide_runs(tmp_path, monkeypatch, capsys):
                  "hcp  CovGap 0.037  AvgSize 0.426"):
         assert line in out
         assert " ".join(line.split()) in " ".join(GUIDE.read_text().split())
+
+
+# -- calibration on Dask ----------------------------------------------------------------------
+@pytest.mark.filterwarnings("ignore:.*:DeprecationWarning")
+def test_dask_engines_give_the_streamed_calibration(npy_data, tmp_path, capsys):
+    distributed = pytest.importorskip("distributed")
+    root, _ = npy_data
+    argv = ["calibrate", "--probs", root / "probs", "--labels", root / "labels", "--format",
+            "npy", "--method", "hcp", "--lambda", "0.9", "--rare-classes", "4,5", "--quiet"]
+    status, _, err = _run([*argv, "--out", tmp_path / "stream.json"], capsys)
+    assert status == 0, err
+    status, _, err = _run([*argv, "--out", tmp_path / "local.json", "--dask-local", "2"], capsys)
+    assert status == 0, err
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        status, _, err = _run([*argv, "--out", tmp_path / "remote.json", "--dask-scheduler",
+                               cluster.scheduler_address], capsys)
+    assert status == 0, err
+    streamed = (tmp_path / "stream.json").read_text()
+    assert (tmp_path / "local.json").read_text() == streamed
+    assert (tmp_path / "remote.json").read_text() == streamed
+    configs = {name: json.loads(sidecar_path(tmp_path / f"{name}.json").read_text())
+               for name in ("stream", "local", "remote")}
+    assert configs["local"]["engine"] == "dask, 2 local worker process(es)"
+    assert configs["remote"]["engine"].startswith("dask, scheduler tcp://")
+    for name in ("local", "remote"):
+        assert configs[name]["alpha_protocol"] == configs["stream"]["alpha_protocol"]
+
+
+def test_dask_worker_errors_are_one_line(npy_data, tmp_path, capsys):
+    pytest.importorskip("distributed")
+    root, scans = npy_data
+    (tmp_path / "labels").mkdir()
+    for scan_id, _, labels in scans:
+        np.save(tmp_path / "labels" / f"{scan_id}.npy", labels)
+    bad = scans[2][2].copy()
+    bad[1, 2, 3] = 9
+    np.save(tmp_path / "labels" / "000002.npy", bad)
+    status, _, err = _run([*_calibrate_argv(root, **{"--labels": tmp_path / "labels"}),
+                           "--dask-local", "1"], capsys)
+    _assert_one_line_error(status, err, "block 2", "9")
+
+
+def test_dask_local_needs_a_worker(npy_data, capsys):
+    root, _ = npy_data
+    status, _, err = _run([*_calibrate_argv(root), "--dask-local", "0"], capsys)
+    _assert_one_line_error(status, err, "--dask-local", "at least 1 worker")
