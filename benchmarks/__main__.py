@@ -140,7 +140,12 @@ def run_benchmark(benchmark: Benchmark, quick: bool, json_path: Path,
         os.killpg(process.pid, signal.SIGKILL)
         process.wait()
         returncode = None
-    pump.join()
+    except BaseException:
+        # Its own session does not get the terminal's Ctrl-C, so it must not outlive us.
+        os.killpg(process.pid, signal.SIGKILL)
+        raise
+    # A straggling grandchild could hold the pipe open; its tail is not worth waiting for.
+    pump.join(timeout=30)
     seconds = time.perf_counter() - start
     outcome = Outcome(benchmark, command, seconds, returncode, stderr_tail=_tail_text(tail))
     if returncode is None:
