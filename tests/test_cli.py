@@ -574,7 +574,7 @@ def test_dask_worker_errors_are_one_line(npy_data, tmp_path, capsys):
     np.save(tmp_path / "labels" / "000002.npy", bad)
     status, _, err = _run([*_calibrate_argv(root, **{"--labels": tmp_path / "labels"}),
                            "--dask-local", "1"], capsys)
-    _assert_one_line_error(status, err, "block 2", "9")
+    _assert_one_line_error(status, err, "scan 2", "value 9 at position (1, 2, 3)")
 
 
 def test_dask_local_needs_a_worker(npy_data, capsys):

@@ -35,7 +35,7 @@ except ImportError as error:  # pragma: no cover - exercised only without the ex
 
 from hcp._validation import check_labels
 from hcp.alpha import argmax_error_counts
-from hcp.occ.grid import softmax
+from hcp.occ.grid import grid_to_rows, softmax
 from hcp.streaming import PassTask, check_streaming_model, fit_stages, merge_partials
 
 __all__ = ["ScanArrays", "dask_argmax_error_counts", "fit_dask", "folder_arrays",
@@ -197,14 +197,20 @@ def _check_workers(client: Any) -> None:
         ) from None
 
 
+def _blocks(array: da.Array) -> np.ndarray:
+    """The row blocks of an array as Delayed objects. Unoptimized on purpose: optimizing each
+    array's graph on its own renames the shared tasks (e.g. one scan read that yields rows,
+    labels and mask), and every pass would then read each scan three times."""
+    return array.to_delayed(optimize_graph=False).ravel()
+
+
 class _Passes:
     """Runs each pass of the calibration as one Dask computation over the row blocks."""
 
     def __init__(self, probs: da.Array, labels: da.Array, valid: da.Array | None,
                  compute: dict, bar: Any):
-        self.probs_blocks = probs.to_delayed().ravel()
-        self.label_blocks = labels.to_delayed().ravel()
-        self.valid_blocks = (None if valid is None else valid.to_delayed().ravel())
+        self.probs_blocks, self.label_blocks = _blocks(probs), _blocks(labels)
+        self.valid_blocks = None if valid is None else _blocks(valid)
         chunks = probs.chunks[0]
         if any(np.isnan(c) for c in chunks):
             self.bounds = [(None, None)] * len(chunks)
@@ -332,11 +338,10 @@ def dask_argmax_error_counts(probs: Any, labels: Any, valid: Any = None, *,
     probs, labels, valid = _aligned(probs, labels, valid)
     n_classes = int(probs.shape[1])
     count = dask.delayed(_block_error_counts, pure=True)
-    valid_blocks = (None if valid is None else valid.to_delayed().ravel())
+    valid_blocks = None if valid is None else _blocks(valid)
     level = [
         count(p, y, None if valid_blocks is None else valid_blocks[i], n_classes)
-        for i, (p, y) in enumerate(zip(probs.to_delayed().ravel(), labels.to_delayed().ravel(),
-                                       strict=True))
+        for i, (p, y) in enumerate(zip(_blocks(probs), _blocks(labels), strict=True))
     ]
     total = dask.delayed(sum, pure=True)
     while len(level) > 1:
@@ -384,56 +389,52 @@ class _Shipped:
 
 
 class ScanArrays(NamedTuple):
-    """Rows of many scans as Dask arrays, one block per scan (what :func:`fit_dask` takes).
+    """Calibration rows of many scans as Dask arrays, one block per scan (for :func:`fit_dask`).
+
+    Only the voxels that count (label not ``ignore_index``, inside the scan's valid mask) are
+    rows, so the row count of each block is known once the scan is read: the arrays have
+    unknown chunk sizes (``nan``), which :func:`fit_dask` takes as they are.
 
     Attributes
     ----------
-    probs : dask.array of shape (n_scans * X * Y * Z, K)
-        Probability rows in C order of the grid.
-    labels : dask.array of shape (n,)
-        Labels (``ignore_index`` where not calibrated on).
-    valid : dask.array of shape (n,) of bool
-        ``labels != ignore_index``, and the scan's valid mask when it has one.
+    probs : dask.array of shape (nan, K)
+        Probability rows, in C order of each scan's grid.
+    labels : dask.array of shape (nan,)
+        Their labels (int64).
+    valid : None
+        Already applied (kept so that ``fit_dask(model, *arrays[:3])`` reads naturally).
     grid_shape : tuple
         ``(X, Y, Z)`` of every scan.
     """
 
     probs: da.Array
     labels: da.Array
-    valid: da.Array
+    valid: None
     grid_shape: tuple
 
 
 def _scan_rows(load: Callable, item: Any, index: int, n_classes: int, grid_shape: tuple,
-               logits: bool, ignore_index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Load one scan on a worker and lay it out as rows, labels and a valid mask."""
+               logits: bool, ignore_index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Load one scan on a worker and gather its calibration rows and labels."""
     scan = load(item)
     if not isinstance(scan, tuple | list) or len(scan) not in (2, 3):
         raise TypeError(f"scan {index}: load must return (probs, labels) or (probs, labels, "
                         "valid)")
-    volume, labels = np.asarray(scan[0]), np.asarray(scan[1])
-    if volume.shape != (n_classes, *grid_shape):
-        raise ValueError(f"scan {index}: probabilities of shape {volume.shape}, expected "
+    volume = scan[0]
+    if tuple(np.shape(volume)) != (n_classes, *grid_shape):
+        raise ValueError(f"scan {index}: probabilities of shape {np.shape(volume)}, expected "
                          f"{(n_classes, *grid_shape)} like the first scan")
-    if labels.shape != grid_shape:
-        raise ValueError(f"scan {index}: labels of shape {labels.shape}, expected {grid_shape}")
-    if logits:
-        volume = softmax(volume, axis=0)
-    rows = np.ascontiguousarray(volume.reshape(n_classes, -1).T)
-    labels = labels.reshape(-1).astype(np.int64)
-    valid = labels != ignore_index
-    if len(scan) == 3 and scan[2] is not None:
-        mask = np.asarray(scan[2])
-        if mask.shape != grid_shape:
-            raise ValueError(f"scan {index}: valid mask of shape {mask.shape}, expected "
-                             f"{grid_shape}")
-        valid &= mask.reshape(-1).astype(bool)
-    return rows, labels, valid
+    valid = scan[2] if len(scan) == 3 else None
+    try:
+        rows = grid_to_rows(volume, scan[1], valid, logits=logits, ignore_index=ignore_index)
+    except (ValueError, TypeError) as error:
+        raise type(error)(f"scan {index}: {error}") from None
+    return rows.rows, rows.labels.astype(np.int64)
 
 
 def scan_arrays(items: Sequence, load: Callable[[Any], tuple], *, logits: bool = False,
                 ignore_index: int = 255) -> ScanArrays:
-    """Dask arrays of the rows of many voxel scans, each scan read by ``load`` on a worker.
+    """Dask arrays of the calibration rows of many voxel scans, read by ``load`` on a worker.
 
     Parameters
     ----------
@@ -441,8 +442,8 @@ def scan_arrays(items: Sequence, load: Callable[[Any], tuple], *, logits: bool =
         One entry per scan (e.g. a pair of paths), handed to ``load``.
     load : callable
         ``load(item)`` returns ``(probs (K, X, Y, Z), labels (X, Y, Z))`` or
-        ``(probs, labels, valid)``; it runs on the workers (so it must be picklable and the
-        files readable there). The first scan is also read here, for ``K`` and the grid.
+        ``(probs, labels, valid)``; it runs on the workers (so the files must be readable
+        there). The first scan is also read here, for ``K``, the grid and the dtype.
     logits : bool
         The volumes hold logits: a softmax over classes is applied on the worker.
     ignore_index : int
@@ -451,8 +452,7 @@ def scan_arrays(items: Sequence, load: Callable[[Any], tuple], *, logits: bool =
     Returns
     -------
     ScanArrays
-        ``probs`` (dtype of the first scan; float32 after a softmax of float16), ``labels``,
-        ``valid``, ``grid_shape``. Pass ``*arrays[:3]`` to :func:`fit_dask`.
+        Pass ``*arrays[:3]`` to :func:`fit_dask`; block ``i`` is scan ``i``.
 
     Examples
     --------
@@ -460,31 +460,29 @@ def scan_arrays(items: Sequence, load: Callable[[Any], tuple], *, logits: bool =
     >>> scans = [(rng.dirichlet(np.ones(3), size=(4, 4, 2)).transpose(3, 0, 1, 2),
     ...           rng.integers(0, 3, size=(4, 4, 2))) for _ in range(3)]
     >>> arrays = scan_arrays(range(3), lambda i: scans[i])
-    >>> arrays.probs.shape, arrays.probs.numblocks
-    ((96, 3), (3, 1))
+    >>> arrays.probs.numblocks, arrays.probs.compute().shape
+    ((3, 1), (96, 3))
     """
     items = list(items)
     if not items:
         raise ValueError("items: no scans")
     first = load(items[0])
-    volume = np.asarray(first[0]) if isinstance(first, tuple | list) else None
-    if volume is None or volume.ndim != 4:
+    volume = np.asarray(first[0][:, :1, :1, :1]) if isinstance(first, tuple | list) else None
+    if volume is None or np.ndim(first[0]) != 4:
         raise ValueError("load: the first scan's probabilities must be a (K, X, Y, Z) array")
-    n_classes, grid_shape = int(volume.shape[0]), tuple(int(s) for s in volume.shape[1:])
-    dtype = softmax(volume[:, :1, :1, :1], axis=0).dtype if logits else volume.dtype
+    n_classes = int(np.shape(first[0])[0])
+    grid_shape = tuple(int(size) for size in np.shape(first[0])[1:])
+    dtype = softmax(volume, axis=0).dtype if logits else volume.dtype
     del first, volume
-    n_voxels = int(np.prod(grid_shape))
-    read = dask.delayed(_scan_rows, pure=True, nout=3)
+    read = dask.delayed(_scan_rows, pure=True, nout=2)
     shipped = dask.delayed(_Shipped(load, "load"), pure=False)
-    probs, labels, valid = [], [], []
+    probs, labels = [], []
     for index, item in enumerate(items):
-        rows, scan_labels, scan_valid = read(shipped, item, index, n_classes, grid_shape, logits,
-                                             ignore_index)
-        probs.append(da.from_delayed(rows, shape=(n_voxels, n_classes), dtype=dtype))
-        labels.append(da.from_delayed(scan_labels, shape=(n_voxels,), dtype=np.int64))
-        valid.append(da.from_delayed(scan_valid, shape=(n_voxels,), dtype=bool))
-    return ScanArrays(da.concatenate(probs), da.concatenate(labels), da.concatenate(valid),
-                      grid_shape)
+        rows, scan_labels = read(shipped, item, index, n_classes, grid_shape, logits,
+                                 ignore_index)
+        probs.append(da.from_delayed(rows, shape=(np.nan, n_classes), dtype=dtype))
+        labels.append(da.from_delayed(scan_labels, shape=(np.nan,), dtype=np.int64))
+    return ScanArrays(da.concatenate(probs), da.concatenate(labels), None, grid_shape)
 
 
 class _FolderLoader:
@@ -542,8 +540,8 @@ def folder_arrays(prob_folder: str | PathLike, label_folder: str | PathLike, *,
     ...         np.save(Path(root, "probs", scan + ".npy"), volume.astype(np.float32))
     ...         np.save(Path(root, "labels", scan + ".npy"), rng.integers(0, 3, (4, 4, 2)))
     ...     arrays = folder_arrays(Path(root, "probs"), Path(root, "labels"))
-    ...     int(arrays.valid.sum().compute())
-    64
+    ...     arrays.labels.compute().shape
+    (64,)
     """
     from hcp.occ.datasets.model_outputs import pair_scans
 
