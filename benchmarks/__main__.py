@@ -28,6 +28,7 @@ import sys
 import tempfile
 import threading
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -196,6 +197,7 @@ def _display(command: Sequence[str]) -> str:
 def render_section(outcome: Outcome) -> str:
     """The markdown section of one outcome: its report, or its error and stderr tail."""
     command = _display(outcome.command)
+    trace = ""
     if outcome.ok:
         try:
             body = load_report(outcome.benchmark.script)(outcome.result)
@@ -203,9 +205,11 @@ def render_section(outcome: Outcome) -> str:
                     f"benchmark, set-up included._\n")
         except Exception as error:  # noqa: BLE001 - any failure of report() is recorded
             outcome.error = f"its report() raised {type(error).__name__}: {error}"
+            trace = (f"Traceback of report():\n\n```\n"
+                     f"{traceback.format_exc()[-STDERR_TAIL:].rstrip()}\n```\n\n")
     tail = outcome.stderr_tail or "(no stderr)"
     return (f"### {outcome.benchmark.title} (`{outcome.benchmark.script.name}`): **FAILED**\n\n"
-            f"`{command}` failed after {outcome.seconds:.0f} s: {outcome.error}.\n\n"
+            f"`{command}` failed after {outcome.seconds:.0f} s: {outcome.error}.\n\n{trace}"
             f"Last lines of its stderr:\n\n```\n{tail}\n```\n")
 
 

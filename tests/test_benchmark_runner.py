@@ -216,6 +216,7 @@ def test_failing_benchmark_is_recorded_and_the_exit_status_is_1(runner, tmp_path
     assert "step 1 ok" in text and "RuntimeError: the disk is full" in text
     assert "### The badreport benchmark (`bench_badreport.py`): **FAILED**" in text
     assert "its report() raised KeyError: 'missing key'" in text
+    assert "Traceback of report():" in text and 'return result["missing key"]' in text
     assert "| boom | **FAILED** (exit status 1) |" in text
     assert "| fine | ok |" in text
     assert "This is a `--quick` run" in text
