@@ -106,6 +106,11 @@ def run(folder: Path, n_scans: int, repeats: int, workers: int, quick: bool) -> 
         warnings.simplefilter("ignore", UserWarning)
         dask_fit(_models()["CCCP"](), *arrays[:3], client=client)
     warm_up_seconds = time.perf_counter() - start
+    # The same rows read once into the workers' memory: the passes then only score.
+    start = time.perf_counter()
+    persisted = client.persist([arrays.probs, arrays.labels])
+    distributed.wait(persisted)
+    persist_seconds = time.perf_counter() - start
     results: dict = {}
     try:
         for name, make in _models().items():
@@ -117,13 +122,17 @@ def run(folder: Path, n_scans: int, repeats: int, workers: int, quick: bool) -> 
                     lambda make=make: fit_stream(make(), scans), repeats)
                 dask_s, dask_model, dask_runs = median_time(
                     lambda make=make: dask_fit(make(), *arrays[:3], client=client), repeats)
+                persisted_s, persisted_model, persisted_runs = median_time(
+                    lambda make=make: dask_fit(make(), *persisted, client=client), repeats)
             reference = memory_model.to_json()
             results[name] = {
                 "in_memory_seconds": memory_s, "stream_seconds": stream_s,
-                "dask_seconds": dask_s, "in_memory_runs": memory_runs,
+                "dask_seconds": dask_s, "dask_persisted_seconds": persisted_s,
+                "dask_persisted_runs": persisted_runs, "in_memory_runs": memory_runs,
                 "stream_runs": stream_runs, "dask_runs": dask_runs,
                 "stream_identical": stream_model.to_json() == reference,
-                "dask_identical": dask_model.to_json() == reference,
+                "dask_identical": (dask_model.to_json() == reference
+                                   and persisted_model.to_json() == reference),
             }
         worker_rss = sorted(client.run(_worker_peak_rss_mib).values())
     finally:
@@ -135,7 +144,7 @@ def run(folder: Path, n_scans: int, repeats: int, workers: int, quick: bool) -> 
         "n_calibration": int(labels.shape[0]),
         "bytes": int(sum((folder / f"{i:06d}.npy").stat().st_size for i in range(n_scans))),
         "write_seconds": write_seconds, "cluster_start_seconds": cluster_seconds,
-        "warm_up_seconds": warm_up_seconds,
+        "warm_up_seconds": warm_up_seconds, "persist_seconds": persist_seconds,
         "worker_peak_rss_mib": worker_rss, "methods": results,
     }
 
@@ -146,10 +155,12 @@ def report(result: dict) -> str:
     Examples
     --------
     >>> method = {"in_memory_seconds": 1.0, "stream_seconds": 4.0, "dask_seconds": 2.5,
+    ...           "dask_persisted_seconds": 1.5,
     ...           "stream_identical": True, "dask_identical": True}
     >>> result = {"args": {"scans": 2, "repeats": 3, "workers": 2, "classes": 20,
     ...                    "grid": [256, 256, 32]}, "n_calibration": 10, "bytes": 2**30,
     ...           "write_seconds": 1.0, "cluster_start_seconds": 2.0, "warm_up_seconds": 1.0,
+    ...           "persist_seconds": 1.0,
     ...           "worker_peak_rss_mib": [300.0, 310.0], "methods": {"CCCP": method}}
     >>> "streaming / Dask: **1.60×**" in report(result)
     True
@@ -160,7 +171,7 @@ def report(result: dict) -> str:
     table = []
     for name, m in result["methods"].items():
         table.append([name, f"{m['in_memory_seconds']:.2f}", f"{m['stream_seconds']:.2f}",
-                      f"{m['dask_seconds']:.2f}",
+                      f"{m['dask_seconds']:.2f}", f"{m['dask_persisted_seconds']:.2f}",
                       f"{m['stream_seconds'] / m['dask_seconds']:.2f}",
                       f"{m['dask_seconds'] / m['in_memory_seconds']:.2f}",
                       agreement(m["stream_identical"] and m["dask_identical"])])
@@ -172,10 +183,14 @@ def report(result: dict) -> str:
         f"single-threaded worker processes on the same machine, the workers reading the files. "
         f"Median of {args['repeats']} runs of each, in one run of the benchmark; starting the "
         f"cluster took {result['cluster_start_seconds']:.1f} s and a first CCCP fit that "
-        f"imports hcp on the workers {result['warm_up_seconds']:.1f} s (neither included).",
+        f"imports hcp on the workers {result['warm_up_seconds']:.1f} s (neither included). "
+        f"\"Rows persisted\": the scans' rows read once into the workers' memory "
+        f"(`client.persist`, {result['persist_seconds']:.1f} s, not included), so the passes "
+        f"only score.",
         "",
         markdown_table(["method", "in memory `fit` (s)", "one process `fit_stream` (s)",
-                        f"Dask, {args['workers']} workers (s)", "stream / Dask",
+                        f"Dask, {args['workers']} workers (s)", "Dask, rows persisted (s)",
+                        "stream / Dask",
                         "Dask / in memory", "fitted models"], table),
         "",
     ]

@@ -124,6 +124,29 @@ def test_stream_section_says_one_run(runner):
     assert "not compared in this run" in text
 
 
+DASK_METHOD = {"in_memory_seconds": 2.0, "stream_seconds": 4.8, "dask_seconds": 4.0,
+               "dask_persisted_seconds": 1.6, "stream_identical": True, "dask_identical": True}
+DASK = {
+    "benchmark": "dask",
+    "args": {"scans": 8, "repeats": 3, "workers": 2, "classes": 20, "grid": [256, 256, 32]},
+    "n_calibration": 10_068_460, "bytes": 680_000_000, "write_seconds": 30.0,
+    "cluster_start_seconds": 1.0, "warm_up_seconds": 5.0, "persist_seconds": 2.0,
+    "worker_peak_rss_mib": [380.0, 390.0],
+    "methods": {"HCP (KL)": DASK_METHOD,
+                "CCCP": {**DASK_METHOD, "dask_identical": False}},
+}
+
+
+def test_dask_section(runner):
+    text = runner.load_report(BENCHMARKS / "bench_dask.py")(DASK)
+    assert text.startswith("### Dask: exact `fit_dask` on a LocalCluster")
+    assert "10,068,460 calibration voxels" in text and "Median of 3 runs" in text
+    assert "| HCP (KL) | 2.00 | 4.80 | 4.00 | 1.60 | 1.20 | 2.00 | identical |" in text
+    assert "| CCCP | 2.00 | 4.80 | 4.00 | 1.60 | 1.20 | 2.00 | **DIFFERENT** |" in text
+    assert "streaming / Dask: **1.20×**" in text
+    assert "peak RSS per worker: 380, 390 MiB" in text
+
+
 def test_pgc_section(runner):
     text = runner.load_report(BENCHMARKS / "bench_pgc.py")(PGC)
     assert text.startswith("### PGC vs binary voxelization")
