@@ -81,6 +81,7 @@ def write_scans(folder: Path, n_scans: int) -> float:
 
 
 def run(folder: Path, n_scans: int, repeats: int, workers: int, quick: bool) -> dict:
+    import dask
     import distributed
 
     from hcp.occ import LazyScans, fit_stream, grid_to_rows
@@ -100,19 +101,14 @@ def run(folder: Path, n_scans: int, repeats: int, workers: int, quick: bool) -> 
     client = distributed.Client(cluster, set_as_default=False)
     cluster_seconds = time.perf_counter() - start
     arrays = scan_arrays(range(n_scans), load)
-    # The first computation imports hcp, numpy and the loader on every worker: timed apart.
-    start = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        dask_fit(_models()["CCCP"](), *arrays[:3], client=client)
-    warm_up_seconds = time.perf_counter() - start
-    # The same rows read once into the workers' memory: the passes then only score.
-    start = time.perf_counter()
-    persisted = client.persist([arrays.probs, arrays.labels])
-    distributed.wait(persisted)
-    persist_seconds = time.perf_counter() - start
     results: dict = {}
     try:
+        # The first computation imports hcp, numpy and the loader on every worker: timed apart.
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            dask_fit(_models()["CCCP"](), *arrays[:3], client=client)
+        warm_up_seconds = time.perf_counter() - start
         for name, make in _models().items():
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # unattainable-class notes
@@ -122,19 +118,31 @@ def run(folder: Path, n_scans: int, repeats: int, workers: int, quick: bool) -> 
                     lambda make=make: fit_stream(make(), scans), repeats)
                 dask_s, dask_model, dask_runs = median_time(
                     lambda make=make: dask_fit(make(), *arrays[:3], client=client), repeats)
-                persisted_s, persisted_model, persisted_runs = median_time(
-                    lambda make=make: dask_fit(make(), *persisted, client=client), repeats)
             reference = memory_model.to_json()
             results[name] = {
                 "in_memory_seconds": memory_s, "stream_seconds": stream_s,
-                "dask_seconds": dask_s, "dask_persisted_seconds": persisted_s,
-                "dask_persisted_runs": persisted_runs, "in_memory_runs": memory_runs,
+                "dask_seconds": dask_s, "in_memory_runs": memory_runs,
                 "stream_runs": stream_runs, "dask_runs": dask_runs,
+                "reference": reference,
                 "stream_identical": stream_model.to_json() == reference,
-                "dask_identical": (dask_model.to_json() == reference
-                                   and persisted_model.to_json() == reference),
+                "dask_identical": dask_model.to_json() == reference,
             }
+        # Peak memory of reading and scoring (before the persisted rows add their own bytes).
         worker_rss = sorted(client.run(_worker_peak_rss_mib).values())
+        # The same rows read once into the workers' memory: the passes then only score. Done
+        # last: persisted arrays keep their keys, so a later fit of `arrays` would reuse them.
+        start = time.perf_counter()
+        persisted = client.persist([arrays.probs, arrays.labels])
+        dask.compute(persisted[0][:, 0].max(), persisted[1].max(), scheduler=client)
+        persist_seconds = time.perf_counter() - start
+        for name, make in _models().items():
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                seconds, model, runs = median_time(
+                    lambda make=make: dask_fit(make(), *persisted, client=client), repeats)
+            entry = results[name]
+            entry.update(dask_persisted_seconds=seconds, dask_persisted_runs=runs)
+            entry["dask_identical"] &= model.to_json() == entry.pop("reference")
     finally:
         client.close()
         cluster.close()
@@ -196,11 +204,14 @@ def report(result: dict) -> str:
     ]
     for name, m in result["methods"].items():
         speedup = m["stream_seconds"] / m["dask_seconds"]
+        persisted = m["stream_seconds"] / m["dask_persisted_seconds"]
         lines.append(f"* {name}: streaming / Dask: **{speedup:.2f}×** (the speed-up of the "
-                     "cluster over one process reading the same files)")
+                     f"cluster over one process reading the same files); with the rows "
+                     f"persisted: {persisted:.2f}×")
     lines += [
         "* peak RSS per worker: " + ", ".join(f"{v:.0f}" for v in result["worker_peak_rss_mib"])
-        + " MiB (one scan block, its float64 scores and the digit histogram)",
+        + " MiB before persisting (one scan block, its float64 scores and the digit "
+        "histogram, on top of the worker process itself)",
         "* `fitted models` compares `to_json()` of the streamed and the Dask fit with the "
         "in-memory fit: every threshold and fitted attribute, bit for bit",
         "* the in-memory column starts from rows already in RAM; the other two read the scans "

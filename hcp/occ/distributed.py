@@ -183,24 +183,30 @@ def _active_client() -> Any:
 
 
 def _check_workers(client: Any) -> None:
-    """Fail fast when the workers cannot import hcp (their tasks would never deserialize)."""
+    """Fail fast when the workers lack this hcp (their tasks would not deserialize, or would
+    compute with other code)."""
     import importlib.metadata
 
     if not hasattr(client, "run"):
         return
     try:
-        client.run(importlib.metadata.version, "hcp")
+        versions = client.run(importlib.metadata.version, "hcp")
     except importlib.metadata.PackageNotFoundError:
         raise RuntimeError(
             "client: hcp is not installed on the Dask workers; install the same hcp version "
             "in their environment"
         ) from None
+    here = importlib.metadata.version("hcp")
+    other = {worker: version for worker, version in versions.items() if version != here}
+    if other:
+        raise RuntimeError(f"client: the Dask workers run other hcp versions than this "
+                           f"process ({here}): {other}")
 
 
 def _blocks(array: da.Array) -> np.ndarray:
     """The row blocks of an array as Delayed objects. Unoptimized on purpose: optimizing each
-    array's graph on its own renames the shared tasks (e.g. one scan read that yields rows,
-    labels and mask), and every pass would then read each scan three times."""
+    array's graph on its own renames the shared tasks (e.g. one scan read that yields rows
+    and labels), and every pass would then read each scan twice."""
     return array.to_delayed(optimize_graph=False).ravel()
 
 

@@ -267,3 +267,25 @@ def test_dask_argmax_error_counts_match_in_memory():
         with pytest.raises(ValueError, match="labels"):
             dask_argmax_error_counts(da.from_array(p, chunks=(600, 6)),
                                      da.from_array(np.where(valid, y, 255), chunks=600))
+
+
+class _FakeClient:
+    """Stands in for a distributed.Client whose workers report an hcp version (or none)."""
+
+    def __init__(self, version):
+        self.version = version
+
+    def run(self, function, *args):
+        import importlib.metadata
+
+        if self.version is None:
+            raise importlib.metadata.PackageNotFoundError("hcp")
+        return {"tcp://worker:1": self.version}
+
+
+def test_workers_without_this_hcp_are_refused_before_any_work():
+    p, y = make_rows(100, 4, seed=42)
+    with pytest.raises(RuntimeError, match="hcp is not installed on the Dask workers"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), p, y, client=_FakeClient(None))
+    with pytest.raises(RuntimeError, match=r"other hcp versions .*tcp://worker:1.*0\.0\.0rc9"):
+        fit_dask(SplitConformalClassifier(alpha=0.1), p, y, client=_FakeClient("0.0.0rc9"))
