@@ -776,9 +776,14 @@ examples:
   # class-conditional CP, one alpha for every class, logits stored as .npy
   hcp calibrate --probs outputs --labels labels --format npy --method cccp --alpha 0.1 \\
       --logits --out calib/cccp.json
+  # the same HCP calibration on a running Dask cluster (same thresholds, hcp[dask] needed)
+  hcp calibrate --probs outputs/08 --labels sequences/08/voxels --format semantickitti \
+      --method hcp --lambda 0.86 --rare-classes person,bicyclist --out calib/hcp.json \
+      --dask-scheduler tcp://10.0.0.5:8786
 
 The sidecar <out stem>.config.json records the method, the alpha protocol, the resolved
-per-class alpha, the occupied-alpha rule and (for scp with --lambda) SCP's single alpha.
+per-class alpha, the occupied-alpha rule, (for scp with --lambda) SCP's single alpha and the
+engine (one process, or Dask).
 """
 
 _PREDICT_EXAMPLES = """\
