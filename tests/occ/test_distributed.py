@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import concurrent.futures
+import os
 import warnings
 
 import numpy as np
@@ -163,7 +164,19 @@ def test_worker_file_error_surfaces(client, tmp_path):
 
 
 class _LoaderOnlyHere:
-    """Defined in a test module the worker processes cannot import."""
+    """A loader that cannot be unpickled in any other process, like one defined in a module
+    the workers cannot import (whether a test module is importable there depends on paths)."""
+
+    def __init__(self):
+        self.pid = os.getpid()
+
+    def __getstate__(self):
+        return {"pid": self.pid}
+
+    def __setstate__(self, state):
+        if os.getpid() != state["pid"]:
+            raise ModuleNotFoundError("No module named 'only_on_the_client'")
+        self.pid = state["pid"]
 
     def __call__(self, index):
         return np.full((2, 2, 2, 1), 0.5), np.zeros((2, 2, 1), dtype=np.int64)
@@ -171,7 +184,10 @@ class _LoaderOnlyHere:
 
 def test_loader_the_workers_cannot_import_is_an_error_not_a_hang(client):
     arrays = scan_arrays(range(2), _LoaderOnlyHere())
-    with pytest.raises(RuntimeError, match="load: could not be unpickled on a Dask worker"):
+    # The message names whichever import failed ('tests.occ' where the test module is not
+    # importable on the workers, 'only_on_the_client' where it is).
+    with pytest.raises(RuntimeError, match="load: could not be unpickled on a Dask worker "
+                                           r"\(No module named '(tests\.occ|only_on_the_client)"):
         with_deadline(fit_dask, SplitConformalClassifier(alpha=0.1), *arrays[:3],
                       client=client)
 
