@@ -403,7 +403,10 @@ def test_wrong_label_shape(npy_data, tmp_path, capsys):
     _assert_one_line_error(status, err, "scan 000003", "(8, 8, 4)", "(8, 8, 3)")
 
 
-def test_label_out_of_range(npy_data, tmp_path, capsys):
+@pytest.mark.parametrize("engine", [[], ["--dask-local", "1"]], ids=["stream", "dask"])
+def test_label_out_of_range(npy_data, tmp_path, capsys, engine):
+    if engine:
+        pytest.importorskip("distributed")
     root, scans = npy_data
     (tmp_path / "labels").mkdir()
     for scan_id, _, labels in scans:
@@ -411,8 +414,10 @@ def test_label_out_of_range(npy_data, tmp_path, capsys):
     bad = scans[2][2].copy()
     bad[1, 2, 3] = 9
     np.save(tmp_path / "labels" / "000002.npy", bad)
-    status, _, err = _run(_calibrate_argv(root, **{"--labels": tmp_path / "labels"}), capsys)
-    _assert_one_line_error(status, err, "scan 2", "9")
+    status, _, err = _run([*_calibrate_argv(root, **{"--labels": tmp_path / "labels"}),
+                           *engine], capsys)
+    # From a Dask worker too, the error is one line naming the scan and the voxel.
+    _assert_one_line_error(status, err, "scan 2", "value 9 at position (1, 2, 3)")
 
 
 def test_predict_with_wrong_class_count(npy_data, tmp_path, capsys):
@@ -561,20 +566,6 @@ def test_dask_engines_give_the_streamed_calibration(npy_data, tmp_path, capsys):
     assert configs["remote"]["engine"].startswith("dask, scheduler tcp://")
     for name in ("local", "remote"):
         assert configs[name]["alpha_protocol"] == configs["stream"]["alpha_protocol"]
-
-
-def test_dask_worker_errors_are_one_line(npy_data, tmp_path, capsys):
-    pytest.importorskip("distributed")
-    root, scans = npy_data
-    (tmp_path / "labels").mkdir()
-    for scan_id, _, labels in scans:
-        np.save(tmp_path / "labels" / f"{scan_id}.npy", labels)
-    bad = scans[2][2].copy()
-    bad[1, 2, 3] = 9
-    np.save(tmp_path / "labels" / "000002.npy", bad)
-    status, _, err = _run([*_calibrate_argv(root, **{"--labels": tmp_path / "labels"}),
-                           "--dask-local", "1"], capsys)
-    _assert_one_line_error(status, err, "scan 2", "value 9 at position (1, 2, 3)")
 
 
 def test_dask_local_needs_a_worker(npy_data, capsys):
