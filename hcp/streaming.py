@@ -23,7 +23,7 @@ from hcp._validation import (
     check_n_classes,
     check_probability_values,
 )
-from hcp.calibration import CalibrationStage
+from hcp.calibration import CalibrationStage, group_counts
 
 __all__ = ["fit_streaming"]
 
@@ -163,17 +163,15 @@ class PassTask:
             groups = np.zeros(scores.shape[0], dtype=np.int64)
         keys = _keys(scores)
         selection = self.selection
+        rows = selection.matching(keys, groups)
         if self.kind == COLLECT:
-            rows = selection.matching(keys, groups)
             return {"groups": groups[rows], "scores": scores[rows]}
         n_groups = selection.n_groups
-        rows = selection.matching(keys, groups)
         index = groups[rows] * _DIGITS + selection.digits(keys[rows])
         partial = {"histogram": np.bincount(index, minlength=n_groups * _DIGITS)}
         if self.kind == FIRST:
             partial["rows"] = probabilities.shape[0]
-            used = groups[groups >= 0]
-            partial["counts"] = np.bincount(used, minlength=n_groups)[:n_groups].astype(np.int64)
+            partial["counts"] = group_counts(groups, scores.shape[0], n_groups)
             if self.stage.tally_size:
                 partial["tally"] = (np.zeros(self.stage.tally_size, dtype=np.int64)
                                     if tally is None else np.asarray(tally, dtype=np.int64))

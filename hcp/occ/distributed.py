@@ -67,9 +67,10 @@ def _block_name(index: int, start: int | None, stop: int | None, masked: bool) -
     return f"probs ({where}{'; row numbers count its valid rows' if masked else ''})"
 
 
-def _run_block(task: PassTask, probabilities: Any, labels: Any, valid: Any, index: int,
-               start: int | None, stop: int | None) -> dict:
-    """One block's partial result (runs on a worker)."""
+def _block_rows(probabilities: Any, labels: Any, valid: Any, index: int, start: int | None,
+                stop: int | None) -> tuple[np.ndarray, np.ndarray, bool]:
+    """A block's rows and labels with its valid mask applied (runs on a worker); the flag
+    says whether rows were dropped."""
     probabilities, labels = np.asarray(probabilities), np.asarray(labels)
     if labels.shape != probabilities.shape[:1]:
         raise ValueError(
@@ -86,6 +87,14 @@ def _run_block(task: PassTask, probabilities: Any, labels: Any, valid: Any, inde
             )
         if not valid.all():
             probabilities, labels, masked = probabilities[valid], labels[valid], True
+    return probabilities, labels, masked
+
+
+def _run_block(task: PassTask, probabilities: Any, labels: Any, valid: Any, index: int,
+               start: int | None, stop: int | None) -> dict:
+    """One block's partial result (runs on a worker)."""
+    probabilities, labels, masked = _block_rows(probabilities, labels, valid, index, start,
+                                                stop)
     # Without a mask, error messages give global row numbers.
     offset = 0 if masked or start is None else start
     return _sparse(task(probabilities, labels, _block_name(index, start, stop, masked), offset))
@@ -203,6 +212,16 @@ def _check_workers(client: Any) -> None:
                            f"process ({here}): {other}")
 
 
+def _tree_sum(level: list, combine: Callable[[list], Any], compute: dict) -> Any:
+    """Reduce per-block Delayed partials with ``combine`` in a tree of fan-in FAN_IN and
+    compute the root."""
+    merge = dask.delayed(combine, pure=True)
+    while len(level) > 1:
+        level = [merge(level[i:i + FAN_IN]) for i in range(0, len(level), FAN_IN)]
+    (result,) = dask.compute(level[0], **compute)
+    return result
+
+
 def _blocks(array: da.Array) -> np.ndarray:
     """The row blocks of an array as Delayed objects. Unoptimized on purpose: optimizing each
     array's graph on its own renames the shared tasks (e.g. one scan read that yields rows
@@ -228,16 +247,13 @@ class _Passes:
 
     def __call__(self, task: PassTask) -> dict:
         shipped = dask.delayed(task, pure=False)  # one copy of the stage per pass, not per block
-        run_block, merge = dask.delayed(_run_block, pure=True), dask.delayed(_merge_many,
-                                                                              pure=True)
+        run_block = dask.delayed(_run_block, pure=True)
         level = [
             run_block(shipped, p, y, None if self.valid_blocks is None else self.valid_blocks[i],
                       i, *self.bounds[i])
             for i, (p, y) in enumerate(zip(self.probs_blocks, self.label_blocks, strict=True))
         ]
-        while len(level) > 1:
-            level = [merge(level[i:i + FAN_IN]) for i in range(0, len(level), FAN_IN)]
-        (result,) = dask.compute(level[0], **self.compute)
+        result = _tree_sum(level, _merge_many, self.compute)
         if "histogram" in result:
             result["histogram"] = _dense(result["histogram"])
         if self.bar is not None:
@@ -317,12 +333,9 @@ def fit_dask(estimator: Any, probs: Any, labels: Any, valid: Any = None, *,
     return estimator
 
 
-def _block_error_counts(probabilities, labels, valid, n_classes: int) -> np.ndarray:
-    probabilities, labels = np.asarray(probabilities), np.asarray(labels)
-    if valid is not None:
-        valid = np.asarray(valid)
-        probabilities, labels = probabilities[valid], labels[valid]
-    labels = check_labels(labels, n_classes, probabilities.shape[0], "labels")
+def _block_error_counts(probabilities, labels, valid, n_classes: int, index: int) -> np.ndarray:
+    probabilities, labels, _ = _block_rows(probabilities, labels, valid, index, None, None)
+    labels = check_labels(labels, n_classes, probabilities.shape[0], f"labels (block {index})")
     support, errors = argmax_error_counts(probabilities, labels)
     return np.stack([support, errors])
 
@@ -346,14 +359,11 @@ def dask_argmax_error_counts(probs: Any, labels: Any, valid: Any = None, *,
     count = dask.delayed(_block_error_counts, pure=True)
     valid_blocks = None if valid is None else _blocks(valid)
     level = [
-        count(p, y, None if valid_blocks is None else valid_blocks[i], n_classes)
+        count(p, y, None if valid_blocks is None else valid_blocks[i], n_classes, i)
         for i, (p, y) in enumerate(zip(_blocks(probs), _blocks(labels), strict=True))
     ]
-    total = dask.delayed(sum, pure=True)
-    while len(level) > 1:
-        level = [total(level[i:i + FAN_IN]) for i in range(0, len(level), FAN_IN)]
     with _scheduler(client) as compute:
-        (result,) = dask.compute(level[0], **compute)
+        result = _tree_sum(level, sum, compute)
     return result[0].astype(np.int64), result[1].astype(np.int64)
 
 
@@ -473,9 +483,9 @@ def scan_arrays(items: Sequence, load: Callable[[Any], tuple], *, logits: bool =
     if not items:
         raise ValueError("items: no scans")
     first = load(items[0])
-    volume = np.asarray(first[0][:, :1, :1, :1]) if isinstance(first, tuple | list) else None
-    if volume is None or np.ndim(first[0]) != 4:
+    if not isinstance(first, tuple | list) or np.ndim(first[0]) != 4:
         raise ValueError("load: the first scan's probabilities must be a (K, X, Y, Z) array")
+    volume = np.asarray(first[0][:, :1, :1, :1])
     n_classes = int(np.shape(first[0])[0])
     grid_shape = tuple(int(size) for size in np.shape(first[0])[1:])
     dtype = softmax(volume, axis=0).dtype if logits else volume.dtype
