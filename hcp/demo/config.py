@@ -78,6 +78,9 @@ class TrainConfig:
         Training of each occupancy network: ``steps`` AdamW steps (cosine schedule), each on
         ``batch`` frames and one ``crop_size`` x ``crop_size`` column (all heights) of their
         volumes.
+    class_weighting : str
+        The cross-entropy's class weights: ``"inverse-sqrt"`` (default) or
+        ``"inverse-log"`` (see :func:`hcp.demo.network.class_weights`).
     image_channels, depth_channels, hidden_channels : int
         Widths of the 2D image encoder (F_I), the PSS depth encoder (F_D) and the 3D head.
     depth_base_channels : int
@@ -93,15 +96,16 @@ class TrainConfig:
     seeds: tuple[int, ...] = (0, 1, 2)
     voxel_size: float = 0.8
     downscale: float = 8.0
-    n_train: int = 48
+    n_train: int = 96
     std_head_epochs: int = 15
     std_head_batch: int = 8
     std_head_lr: float = 3e-3
-    steps: int = 200
+    steps: int = 2500
     batch: int = 4
     crop_size: int = 24
     lr: float = 1e-2
     weight_decay: float = 0.01
+    class_weighting: str = "inverse-sqrt"
     image_channels: int = 12
     depth_channels: int = 6
     hidden_channels: int = 16
@@ -120,6 +124,9 @@ class TrainConfig:
         if self.crop_size < 4 or self.crop_size % 4 or self.crop_size > min(self.grid_shape[:2]):
             raise ValueError(f"crop_size: expected a multiple of 4 that fits the grid "
                              f"{self.grid_shape[:2]}, got {self.crop_size}")
+        if self.class_weighting not in ("inverse-sqrt", "inverse-log"):
+            raise ValueError(f"class_weighting: expected 'inverse-sqrt' or 'inverse-log', got "
+                             f"{self.class_weighting!r}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"weight_decay: expected a number >= 0, got {self.weight_decay!r}")
 

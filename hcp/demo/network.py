@@ -19,7 +19,8 @@ from torch.nn import functional
 from hcp.demo.data import DEPTH_SCALE, FrameSet, VoxelProjection
 from hcp.depth_up import DepthFeatureEncoder, fuse_depth_features
 
-__all__ = ["OccupancyNetwork", "class_weights", "train_occupancy", "predict_probabilities"]
+__all__ = ["OccupancyNetwork", "class_weights", "CLASS_WEIGHTINGS", "train_occupancy",
+           "predict_probabilities"]
 
 
 class _ImageEncoder(nn.Module):
@@ -166,17 +167,41 @@ class OccupancyNetwork(nn.Module):
         return self.head(torch.cat([grid[:, None], sampled, position], 1))
 
 
-def class_weights(labels: np.ndarray, n_classes: int) -> Tensor:
-    """Cross-entropy weights ``1 / log(count + e)`` over the seen voxels (MonoScene-like).
+#: Class-weighting rules of the cross-entropy (``TrainConfig.class_weighting``).
+CLASS_WEIGHTINGS: tuple[str, ...] = ("inverse-sqrt", "inverse-log")
+
+#: Largest weight of the "inverse-sqrt" rule (classes absent from the labels get it too).
+MAX_CLASS_WEIGHT = 50.0
+
+
+def class_weights(labels: np.ndarray, n_classes: int, rule: str = "inverse-sqrt") -> Tensor:
+    """Cross-entropy weights from the class counts of the seen voxels (255 not counted).
+
+    ``"inverse-sqrt"``: ``w_c = min(sqrt(n_max / n_c), 50)``, where ``n_max`` is the count
+    of the most frequent class (the empty one, weight 1) and a class with no voxel gets the
+    cap. ``"inverse-log"``: ``w_c = 1 / log(n_c + e)`` (MonoScene-like). The log rule barely
+    separates a class of 10^4 voxels from one of 10^6, so a small network trained with it
+    predicts the ground layer and nothing above it; the square root lets the rare classes
+    pull the argmax (lower precision, much higher recall and mIoU, see docs/demo.md).
 
     Examples
     --------
-    >>> [round(w, 3) for w in class_weights(np.array([0, 0, 0, 1, 255]), 3).tolist()]
-    [0.574, 0.761, 1.0]
+    >>> labels = np.array([0] * 100 + [1] * 4 + [255])
+    >>> [round(w, 3) for w in class_weights(labels, 3).tolist()]
+    [1.0, 5.0, 50.0]
+    >>> [round(w, 3) for w in class_weights(labels, 3, "inverse-log").tolist()]
+    [0.216, 0.525, 1.0]
     """
+    if rule not in CLASS_WEIGHTINGS:
+        raise ValueError(f"rule: expected one of {list(CLASS_WEIGHTINGS)}, got {rule!r}")
     seen = labels[labels != 255].astype(np.int64)
-    counts = np.bincount(seen, minlength=n_classes).astype(np.float64)
-    return torch.from_numpy(1.0 / np.log(counts + math.e)).to(torch.float32)
+    counts = np.bincount(seen, minlength=n_classes)[:n_classes].astype(np.float64)
+    if rule == "inverse-log":
+        weights = 1.0 / np.log(counts + math.e)
+    else:
+        with np.errstate(divide="ignore"):
+            weights = np.minimum(np.sqrt(counts.max() / counts), MAX_CLASS_WEIGHT)
+    return torch.from_numpy(weights).to(torch.float32)
 
 
 def train_occupancy(net: OccupancyNetwork, frames: FrameSet, grids: Tensor, sigma_hat: Tensor,

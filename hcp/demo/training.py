@@ -232,6 +232,10 @@ def _train(out: Path, config: TrainConfig, tasks, jobs: int, log: _Log, command)
     import multiprocessing
 
     started = time.perf_counter()
+    # The code that trains is the code of this moment: read the commit (and whether the tree
+    # has uncommitted changes) before anything is written, so weights trained into a folder
+    # of the checkout itself (hcp/demo/weights) do not make the record say "dirty".
+    source = git_commit()
     log.line(f"training {len(tasks)} networks ({len(config.seeds)} seeds x {len(VARIANTS)} "
              f"variants), {config.steps} steps each, {jobs} process(es); settings "
              f"{json.dumps(config.as_dict())}")
@@ -252,7 +256,7 @@ def _train(out: Path, config: TrainConfig, tasks, jobs: int, log: _Log, command)
         "depth_hat": frames.depth_hat.numpy(), "sigma_true": frames.sigma_true.numpy(),
         "labels": frames.labels, "visible": frames.visible, "sigma_hat": sigma.numpy(),
         "binary": binary.numpy(), "pgc": pgc.numpy(),
-        "weights": class_weights(frames.labels, N_CLASSES).numpy(),
+        "weights": class_weights(frames.labels, N_CLASSES, config.class_weighting).numpy(),
     }
     context = multiprocessing.get_context("spawn")
     queue = context.Queue()
@@ -294,7 +298,7 @@ def _train(out: Path, config: TrainConfig, tasks, jobs: int, log: _Log, command)
         tasks, key=lambda t: (t[0], [n for n, _, _ in VARIANTS].index(t[1])))]
     meta = {
         "config": config.as_dict(),
-        **git_commit(),
+        **source,
         "command": command if command is not None else " ".join(sys.argv),
         "torch": torch.__version__,
         "world": world_fingerprint(),

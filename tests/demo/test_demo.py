@@ -184,15 +184,20 @@ def _tiny_training() -> TrainConfig:
                        std_head_batch=4, image_channels=4, depth_channels=2, hidden_channels=4)
 
 
-def test_training_writes_loadable_weights_independent_of_jobs(tmp_path):
+def test_training_writes_loadable_weights_independent_of_jobs(tmp_path, monkeypatch):
     """`hcp demo train` with 1 and with 2 processes: the same weights, readable back."""
     from hcp.demo import training
 
+    # The commit and its dirtiness are read before any file is written, so training into a
+    # folder of the checkout does not mark the record dirty.
+    monkeypatch.setattr(training, "git_commit", lambda: {
+        "commit": "abc", "dirty": any((tmp_path / "one").glob("*.pt"))})
     config = _tiny_training()
     one = train_weights(tmp_path / "one", config, jobs=1, progress=False, command="test")
     two = train_weights(tmp_path / "two", config, jobs=2, progress=False, command="test")
     assert one["files"] == two["files"]
     assert one["config"] == config.as_dict() and one["command"] == "test"
+    assert (one["commit"], one["dirty"]) == ("abc", False)
     assert one["world"] == training.world_fingerprint()
     weights = load_weights(tmp_path / "one")
     assert sorted(weights.networks) == [(3, v) for v in sorted(["base", "pgc", "pss",
@@ -335,8 +340,23 @@ def test_bird_eye_matches_a_column_loop():
 
 def test_class_weights_follow_inverse_log_counts():
     labels = np.array([0] * 50 + [1] * 5 + [255] * 7)
-    weights = class_weights(labels, 3).numpy()
+    weights = class_weights(labels, 3, "inverse-log").numpy()
     assert weights == pytest.approx([1 / math.log(50 + math.e), 1 / math.log(5 + math.e), 1.0])
+
+
+def test_class_weights_inverse_sqrt_relative_to_the_largest_class_capped():
+    labels = np.array([1] * 900 + [0] * 100 + [2] * 1 + [255] * 3)
+    weights = class_weights(labels, 4).numpy()  # class 3 has no voxel: the cap
+    expected = [math.sqrt(900 / 100), 1.0, min(math.sqrt(900), 50.0), 50.0]
+    assert weights == pytest.approx(expected)
+    assert weights.dtype == np.float32
+
+
+def test_class_weights_rejects_an_unknown_rule():
+    with pytest.raises(ValueError, match="rule: expected one of"):
+        class_weights(np.array([0, 1]), 2, "inverse")
+    with pytest.raises(ValueError, match="class_weighting"):
+        TrainConfig(class_weighting="inverse")
 
 
 def test_markdown_table_formats_cells():
