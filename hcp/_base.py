@@ -38,7 +38,8 @@ class ConformalClassifierMixin(BaseEstimator):
     """Base of the conformal classifiers: validation, label mapping, ``predict``, persistence.
 
     Subclasses define ``_stages(n_classes)`` (their calibration, see :mod:`hcp.calibration`),
-    ``_set_builder(dtype)`` (returns a function from a block of probability rows to its sets)
+    ``_set_builder(dtype)`` (returns a function ``(block, out=None)`` from a block of
+    probability rows to its sets, written into ``out`` when given)
     and ``_fitted_attributes``.
     """
 
@@ -93,7 +94,10 @@ class ConformalClassifierMixin(BaseEstimator):
         shape = (probabilities.shape[0],) if width is None else (probabilities.shape[0], width)
         out = np.empty(shape, dtype=bool)
         for rows, block in validated_blocks(probabilities, name):
-            out[rows] = build(block)
+            if width is None:
+                out[rows] = build(block)
+            else:  # set builders write their block of sets in place
+                build(block, out[rows])
         return out
 
     # -- fit / predict ---------------------------------------------------------------------

@@ -8,7 +8,7 @@ import numpy as np
 
 from hcp._array_api import from_numpy, host_fallback, take_labels
 from hcp._base import ConformalClassifierMixin
-from hcp._sets import lac_floors
+from hcp._sets import FloorComparison, lac_floors
 from hcp._validation import check_score_params
 from hcp.scores import LABEL_SCORES
 
@@ -40,13 +40,17 @@ def true_label_scores_on_device(score: str, probabilities: Any, labels: Any, xp:
 
 
 def set_builder(score: str, params: dict, thresholds: np.ndarray | float, dtype: np.dtype):
-    """Function from probability rows of ``dtype`` to ``{y : score(x, y) <= threshold_y}``."""
+    """Function ``(block, out=None)`` from probability rows of ``dtype`` to
+    ``{y : score(x, y) <= threshold_y}`` (written into ``out`` when given)."""
     if score == "lac":  # one comparison in the input dtype, the same sets as in float64
         floors = lac_floors(np.asarray(thresholds), dtype)
-        floors = floors[0] if floors.shape[0] == 1 else floors[None, :]
-        return lambda block: block >= floors
+        if floors.shape[0] == 1:
+            floor = floors[0]
+            return lambda block, out=None: np.greater_equal(block, floor, out=out)
+        return FloorComparison(floors)
     limits = np.asarray(thresholds, dtype=np.float64)
-    return lambda block: LABEL_SCORES[score](block, **params) <= limits
+    return lambda block, out=None: np.less_equal(LABEL_SCORES[score](block, **params), limits,
+                                                 out=out)
 
 
 class LabelScoreClassifier(ConformalClassifierMixin):

@@ -95,3 +95,69 @@ def lac_probability_floor(threshold: float, dtype: Any) -> np.floating:
     True
     """
     return lac_floors(np.array([threshold], dtype=np.float64), dtype)[0]
+
+
+class FloorComparison:
+    """``block >= floors`` per column, for row blocks of one dtype, optionally into ``out``.
+
+    numpy broadcasts a ``(1, K)`` row of floors along rows with an inner loop of length K, which
+    is slow for short rows (K = 20: ~2x a contiguous comparison). A C-contiguous block is
+    compared instead as one flat array against the floors repeated row after row; the
+    comparisons are the same, element for element, so the result is identical. Other layouts
+    (strided views, e.g. the rows of a ``(K, V)`` volume's transpose) are broadcast as usual.
+
+    Examples
+    --------
+    >>> compare = FloorComparison(np.array([0.5, 0.25], dtype=np.float32))
+    >>> compare(np.array([[0.5, 0.5], [0.75, 0.125]], dtype=np.float32)).tolist()
+    [[True, True], [True, False]]
+    """
+
+    def __init__(self, floors: np.ndarray, block_rows: int = 16384):
+        self.floors = np.asarray(floors)
+        self.row = self.floors[None, :]
+        self.block_rows = block_rows
+        self._tiled: np.ndarray | None = None
+
+    def _tile(self, rows: int) -> np.ndarray:
+        if self._tiled is None or self._tiled.shape[0] < rows * self.floors.shape[0]:
+            self._tiled = np.tile(self.floors, max(rows, self.block_rows))
+        return self._tiled[: rows * self.floors.shape[0]]
+
+    def __call__(self, block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        if out is None:
+            out = np.empty(block.shape, dtype=bool)
+        if block.dtype != self.floors.dtype or not (
+            block.flags.c_contiguous and out.flags.c_contiguous
+        ):
+            return np.greater_equal(block, self.row, out=out)
+        np.greater_equal(block.reshape(-1), self._tile(block.shape[0]), out=out.reshape(-1))
+        return out
+
+
+class RowFill:
+    """Set every row of a boolean block to one row ``pattern`` (a flat copy of the pattern
+    repeated, for C-contiguous blocks; numpy's broadcast copy of a short row is several times
+    slower).
+
+    Examples
+    --------
+    >>> out = np.zeros((2, 3), dtype=bool)
+    >>> RowFill(np.array([True, False, False]))(out).tolist()
+    [[True, False, False], [True, False, False]]
+    """
+
+    def __init__(self, pattern: np.ndarray, block_rows: int = 16384):
+        self.pattern = np.asarray(pattern, dtype=bool)
+        self.block_rows = block_rows
+        self._tiled: np.ndarray | None = None
+
+    def __call__(self, out: np.ndarray) -> np.ndarray:
+        if not out.flags.c_contiguous:
+            out[...] = self.pattern
+            return out
+        size = out.shape[0] * self.pattern.shape[0]
+        if self._tiled is None or self._tiled.shape[0] < size:
+            self._tiled = np.tile(self.pattern, max(out.shape[0], self.block_rows))
+        out.reshape(-1)[...] = self._tiled[:size]
+        return out

@@ -52,6 +52,9 @@ class CalibrationStage(ABC):
     tally_size: int = 0
     #: Rows with a group are few: collect their scores in the first streaming pass.
     collect_first: bool = False
+    #: :meth:`score_rows` scores every row, in order, and a row's group is its label (CCCP):
+    #: in memory the labels then serve as the groups as they are, without a copy.
+    groups_are_labels: bool = False
 
     @abstractmethod
     def score_rows(
@@ -162,9 +165,16 @@ def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray, name: str 
             if index == 0
             else validated_blocks(probabilities, name, check=False)
         )
-        parts = [stage.score_rows(block, labels[rows]) for rows, block in blocks]
+        parts, counts = [], np.zeros(stage.n_groups, dtype=np.int64)
+        for rows, block in blocks:
+            scores, groups, tally = stage.score_rows(block, labels[rows])
+            # Counted per block while its groups are in cache, not in a pass of their own.
+            counts += group_counts(groups, scores.shape[0], stage.n_groups)
+            parts.append((scores, None, tally) if stage.groups_are_labels else
+                         (scores, groups, tally))
         scores, groups, tally = _concatenate(parts, stage.tally_size)
-        counts = group_counts(groups, scores.shape[0], stage.n_groups)
+        if stage.groups_are_labels:
+            groups = labels
         ranks = stage.ranks(counts, tally)
         thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups, counts)
         stage.finish(thresholds, counts, tally)

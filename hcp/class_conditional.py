@@ -25,6 +25,8 @@ __all__ = ["ClassConditionalConformalClassifier"]
 
 
 class _PerClassStage(CalibrationStage):
+    groups_are_labels = True
+
     def __init__(self, model, params: dict, alphas: np.ndarray):
         self.model, self.params, self.alphas = model, params, alphas
         self.n_groups = alphas.shape[0]

@@ -17,6 +17,7 @@ import numpy as np
 
 from hcp._array_api import (
     device_of,
+    foreign_namespace,
     from_numpy,
     group_counts_on_device,
     numpy_dtype,
@@ -26,7 +27,7 @@ from hcp._array_api import (
     to_numpy,
 )
 from hcp._base import ConformalClassifierMixin
-from hcp._sets import lac_floors
+from hcp._sets import FloorComparison, RowFill, lac_floors
 from hcp._validation import (
     SUM_TOLERANCE,
     check_alpha,
@@ -47,6 +48,7 @@ from hcp.persistence import (
 from hcp.quantile import conformal_rank, conformal_ranks
 from hcp.scores import (
     DEFAULT_EPSILON,
+    _kl_scores,
     background_mask,
     kl_scores,
     lac_scores,
@@ -89,28 +91,34 @@ def _kl_mass_floor(limit: float, n_background: int, n_other: int, tolerance: flo
 
     With at least 3 other classes the bound increases with ``m`` above ``|B| ε / e`` (both of
     its terms do; ``|O| / e > 1 + tolerance`` keeps ``t_min`` at ``1 - m + tolerance``), so
-    every row with at least this mass has a score above ``limit``. The search is a bisection
-    over the ordered float64 values of that interval."""
+    every row with at least this mass has a score above ``limit``. The search runs over the
+    ordered float64 values of that interval, 64 probes at a time (about 11 rounds)."""
     start = n_background * np.exp(log_epsilon) / math.e
     stop = 1.0 + tolerance
     if n_other < 3 or not stop > start:
         return np.inf
 
-    def above(value: float) -> bool:
-        bound = _kl_lower_bound(np.array([value]), n_background, n_other, tolerance,
+    def above(keys: np.ndarray) -> np.ndarray:
+        bound = _kl_lower_bound(keys.view(np.float64), n_background, n_other, tolerance,
                                 log_epsilon)
-        return bool(bound[0] > limit)
+        return bound > limit
 
-    if not above(stop):
-        return np.inf
     low, high = (int(np.array([v]).view(np.int64)[0]) for v in (start, stop))
-    while low < high:  # positive float64 values are ordered like their bit patterns
-        middle = (low + high) // 2
-        if above(float(np.array([middle]).view(np.float64)[0])):
-            high = middle
+    if not above(np.array([high], dtype=np.int64))[0]:
+        return np.inf
+    # Positive float64 values are ordered like their bit patterns. Invariant: ``high`` passes
+    # and every value below ``low`` fails.
+    while low < high:
+        step = max(1, (high - low) // 64)
+        probes = np.arange(low, high, step, dtype=np.int64)
+        passes = above(probes)
+        if passes.any():
+            first = int(np.argmax(passes))
+            high = int(probes[first])
+            low = int(probes[first - 1]) + 1 if first else low
         else:
-            low = middle + 1
-    return float(np.array([high]).view(np.float64)[0])
+            low = int(probes[-1]) + 1
+    return float(np.array([high], dtype=np.int64).view(np.float64)[0])
 
 
 def _float_floor(value: float, dtype: np.dtype) -> np.floating:
@@ -125,6 +133,46 @@ def _float_floor(value: float, dtype: np.dtype) -> np.floating:
     while np.float64(np.nextafter(candidate, kind(-np.inf))) >= value:
         candidate = np.nextafter(candidate, kind(-np.inf))
     return candidate
+
+
+#: Unit roundoff of float32.
+_FLOAT32_UNIT = 2.0**-24
+
+
+class _Float32KL:
+    """The KL score (:func:`hcp.scores.kl_scores`) estimated in float32, with an error band.
+
+    ``estimate(rows)`` is ``sum_i q_i log q_i + log(1/ε) sum_B q_i`` in float32 arithmetic,
+    ``q = float32(p)`` (exact for float16 and float32 input), logarithms of ``max(q, tiny)``
+    (a ``q`` below float32's smallest normal adds less than 1e-35), sums by BLAS in any order.
+    For rows whose entries sum to ``1 ± tolerance`` its distance from the float64 score is at
+    most ``band``. First-order error, with ``u = 2^-24`` and a float32 logarithm within 8 ulps:
+    each term ``q log q`` is off by at most ``18 u |p log p| + u p`` (the logarithm, the
+    product, and for float64 input the rounding of ``p``), a sum of K terms adds ``(K - 1) u``
+    times the sum of the magnitudes, and the background term ``(K + 3) u log(1/ε) sum_B p``.
+    With ``sum |p log p| <= (1 + tolerance) log K + 1/e`` this is
+    ``u ((K + 18) S + (K + 3) |log ε| (1 + tolerance) + 4)``; ``band`` is 1024 times that
+    (for K = 20, ε = 1e-3: 0.017), so a row decided by the estimate is decided exactly
+    however the platform's float32 logarithm rounds.
+    """
+
+    def __init__(self, n_classes: int, background: np.ndarray, log_epsilon: float,
+                 tolerance: float):
+        self.weights = np.zeros(n_classes, dtype=np.float32)
+        self.weights[background] = -log_epsilon
+        self.ones = np.ones(n_classes, dtype=np.float32)
+        entropy = (1.0 + tolerance) * math.log(n_classes) + 1.0 / math.e
+        background_term = abs(log_epsilon) * (1.0 + tolerance)
+        first_order = _FLOAT32_UNIT * (
+            (n_classes + 18) * entropy + (n_classes + 3) * background_term + 4.0)
+        self.band = 1024.0 * first_order
+
+    def __call__(self, rows: np.ndarray) -> np.ndarray:
+        q = rows.astype(np.float32, copy=False)
+        terms = np.maximum(q, np.finfo(np.float32).tiny)
+        np.log(terms, out=terms)
+        terms *= q
+        return terms @ self.ones + q @ self.weights
 
 
 class _GeometricStage(CalibrationStage):
@@ -187,28 +235,29 @@ class _SemanticStage(CalibrationStage):
         self.occupied_of: dict = {}  # occupied-mask functions per input dtype
 
     def _gated(self, probabilities, labels):
-        """Non-background rows predicted occupied, and the misses per class."""
+        """The non-background rows, their labels, which are predicted occupied, and the misses
+        per class."""
         model = self.model
         rows = np.flatnonzero(~model.background_[labels])
         if probabilities.dtype not in self.occupied_of:
             self.occupied_of[probabilities.dtype] = model._occupied_builder(probabilities.dtype)
-        block = probabilities[rows]
+        block, row_labels = probabilities[rows], labels[rows]
         occupied = self.occupied_of[probabilities.dtype](block)
-        misses = np.bincount(labels[rows[~occupied]], minlength=model.n_classes_)
-        return block[occupied], labels[rows[occupied]], misses.astype(np.int64)
+        misses = np.bincount(row_labels[~occupied], minlength=model.n_classes_)
+        return block, row_labels, occupied, misses.astype(np.int64)
 
     def label_mask(self):
         return ~self.model.background_
 
     def score_rows(self, probabilities, labels):
-        block, hit_labels, misses = self._gated(probabilities, labels)
-        return lac_scores(block, hit_labels), hit_labels, misses
+        block, row_labels, occupied, misses = self._gated(probabilities, labels)
+        return lac_scores(block, row_labels)[occupied], row_labels[occupied], misses
 
     def code_rows(self, probabilities, labels):
         if probabilities.dtype != np.float16:
             return None
-        block, hit_labels, misses = self._gated(probabilities, labels)
-        return float16_codes(block, hit_labels), hit_labels, misses
+        block, row_labels, occupied, misses = self._gated(probabilities, labels)
+        return float16_codes(block, row_labels)[occupied], row_labels[occupied], misses
 
     def score_rows_on_device(self, probabilities, labels, xp):
         model = self.model
@@ -496,7 +545,10 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
 
     def _label_free_scores(self, probabilities: np.ndarray) -> np.ndarray:
         if self.geometric_score == "kl":
-            return kl_scores(probabilities, np.flatnonzero(self.background_), self.epsilon)
+            if foreign_namespace(probabilities) is not None:
+                return kl_scores(probabilities, np.flatnonzero(self.background_), self.epsilon)
+            return _kl_scores(np.asarray(probabilities), np.flatnonzero(self.background_),
+                              -np.log(float(self.epsilon)))
         return occupied_scores(probabilities, np.flatnonzero(self.background_))
 
     def _occupied_builder(self, dtype: np.dtype):
@@ -504,7 +556,9 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
 
         Exact — the same decisions as comparing the float64 geometric scores with the gate —
         but rows whose score provably clears the gate are decided from the background mass
-        alone, so confident empty rows cost no logarithms.
+        alone, so confident empty rows cost no logarithms, and the KL score of the other rows
+        is estimated in float32 first (:class:`_Float32KL`): only rows whose estimate lies
+        within its error band of the gate are scored in float64.
         """
         rare = self.rare_classes_
         if self.geometric_score == "lac":
@@ -524,28 +578,29 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         floor = (_kl_mass_floor(gate + margin, n_background, n_other, tolerance, log_epsilon)
                  if kl else gate + margin + tolerance)
         floor_in_dtype = _float_floor(floor, dtype) if n_background == 1 else None
+        estimate = (_Float32KL(self.n_classes_, background, log_epsilon, tolerance) if kl
+                    else None)
 
         def occupied(block: np.ndarray) -> np.ndarray:
             if floor_in_dtype is not None:  # one comparison in the input dtype, no float64 copy
-                sure_out = block[:, background[0]] >= floor_in_dtype
+                unsure = np.flatnonzero(block[:, background[0]] < floor_in_dtype)
             else:
-                sure_out = row_sum(block, background) >= floor
+                unsure = np.flatnonzero(row_sum(block, background) < floor)
             result = np.zeros(block.shape[0], dtype=bool)
-            unsure = np.flatnonzero(~sure_out)
             if unsure.size == 0:
                 return result
             rows = block[unsure]
-            mass = row_sum(rows, background)
-            if kl:
-                # sum_i p_i log p_i <= log(max p) * sum_i p_i, rows sum to 1 ± tolerance.
-                log_top = np.log(rows.max(axis=1).astype(np.float64))
-                spread = np.where(log_top <= 0, 1.0 - tolerance, 1.0 + tolerance)
-                sure_in = log_top * spread - log_epsilon * mass < gate - margin
+            if estimate is not None:
+                # A float32 score, off the float64 one by less than its band: rows outside
+                # the band are decided by it, the few inside it are scored exactly.
+                approximate = estimate(rows)
+                sure_in = approximate < gate - estimate.band
+                left = ~sure_in & (approximate <= gate + estimate.band)
             else:
                 # s = 1 - (non-background mass), rows sum to 1 ± tolerance: s = mass ± tolerance.
-                sure_in = mass + tolerance < gate - margin
+                sure_in = row_sum(rows, background) + tolerance < gate - margin
+                left = ~sure_in
             result[unsure[sure_in]] = True
-            left = ~sure_in
             if left.any():
                 result[unsure[left]] = self._label_free_scores(rows[left]) <= gate
             return result
@@ -620,16 +675,15 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
     def _set_builder(self, dtype: np.dtype):
         occupied_of = self._occupied_builder(dtype)
         thresholds = np.where(self.background_, -np.inf, self.semantic_thresholds_)
-        floors = lac_floors(thresholds, dtype)[None, :]
-        background = self.background_
+        compare = FloorComparison(lac_floors(thresholds, dtype))
+        fill_background = RowFill(self.background_)
 
-        def build(block: np.ndarray) -> np.ndarray:
+        def build(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
             occupied = occupied_of(block)
-            sets = np.zeros(block.shape, dtype=bool)
-            sets[np.ix_(~occupied, background)] = True
+            sets = fill_background(np.empty(block.shape, dtype=bool) if out is None else out)
             rows = np.flatnonzero(occupied)
             if rows.size:
-                sets[rows] = block[rows] >= floors
+                sets[rows] = compare(block[rows])
             return sets
 
         return build

@@ -161,11 +161,14 @@ def kth_smallest_by_group(
         counts[0] = scores.shape[0]
     else:
         groups = np.asarray(groups)
-        used = groups >= 0
-        if not used.all():
-            scores, groups = scores[used], groups[used]
+        # Counts that add up to every row leave no negative group: no pass to look for one.
+        if counts is None or int(np.sum(counts)) != groups.shape[0]:
+            used = groups >= 0
+            if not used.all():
+                scores, groups = scores[used], groups[used]
         if counts is None:
             counts = np.bincount(groups, minlength=n_groups)[:n_groups]
+    counts = np.asarray(counts, dtype=np.int64)
     result[ranks > counts] = np.inf
     wanted = np.flatnonzero((ranks >= 1) & (ranks <= counts))
     if wanted.size == 0:
@@ -173,6 +176,22 @@ def kth_smallest_by_group(
     if groups is None or n_groups == 1:
         result[0] = np.partition(scores, ranks[0] - 1)[ranks[0] - 1]
         return result
+    largest = int(np.argmax(counts))
+    if 2 * counts[largest] > scores.shape[0]:
+        # One group holds most rows (the empty class of occupancy data): select its score
+        # among all rows with the others' set to +inf (ranks never exceed the group's count,
+        # so the k-th smallest is one of its own), and group only the remaining rows.
+        mine = groups == largest
+        if largest in wanted:
+            k = ranks[largest] - 1
+            result[largest] = np.partition(np.where(mine, scores, np.inf), k)[k]
+        wanted = wanted[wanted != largest]
+        if wanted.size == 0:
+            return result
+        others = np.flatnonzero(~mine)
+        scores, groups = scores[others], groups[others]
+        counts = counts.copy()
+        counts[largest] = 0
     order = np.argsort(groups.astype(_group_dtype(n_groups), copy=False), kind="stable")
     grouped = scores[order]
     starts = np.concatenate(([0], np.cumsum(counts)[:-1]))

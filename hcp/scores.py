@@ -327,7 +327,13 @@ def kl_scores(
     epsilon = check_real(epsilon, "epsilon", low=0, low_open=True)
     p = np.asarray(probabilities)
     background = np.flatnonzero(background_mask(p.shape[1], empty_class))
-    log_inverse_epsilon = -np.log(epsilon)
+    return _kl_scores(p, background, -np.log(epsilon))
+
+
+def _kl_scores(p: np.ndarray, background: np.ndarray,
+                        log_inverse_epsilon: float) -> np.ndarray:
+    """:func:`kl_scores` of a numpy array with the background columns and ``log(1/ε)``
+    already resolved (the estimators' hot path: no argument checks, the same arithmetic)."""
     out = np.empty(p.shape[0], dtype=np.float64)
     # Row blocks keep the float64 copy and the logs in cache (2-3x faster than whole-array
     # passes); every row's arithmetic is the same whatever the block size or layout.

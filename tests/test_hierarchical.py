@@ -303,3 +303,68 @@ def test_kl_mass_floor_is_a_sound_bound(limit, n_background, n_other, epsilon, s
         rows[:, n_background:] = (1.0 - mass) * rng.dirichlet(np.full(n_other, 0.3), 200)
         rows[:3, n_background:] = (1.0 - mass) / n_other  # the bound's extreme: uniform
         assert (kl_scores(rows, list(range(n_background)), epsilon) > limit).all()
+
+
+def awkward_rows(k, dtype, seed):
+    """Probability rows that stress a float32 KL estimate: zeros, one-hot and uniform rows,
+    subnormal and (for float64) sub-float32 entries, rows summing to 1 ± the tolerance."""
+    from hcp._validation import SUM_TOLERANCE
+
+    rng = np.random.default_rng(seed)
+    tolerance = SUM_TOLERANCE[np.dtype(dtype)]
+    rows = [np.eye(k), np.full((1, k), 1.0 / k), rng.dirichlet(np.full(k, 0.05), 200),
+            rng.dirichlet(np.ones(k), 200)]
+    sparse = rng.dirichlet(np.ones(k), 100)
+    sparse[rng.random(sparse.shape) < 0.5] = 0.0
+    sparse[:, 0] += 1.0 - sparse.sum(axis=1)
+    rows.append(sparse)
+    tiny = rng.dirichlet(np.ones(k), 50)
+    tiny[:, 1:] *= np.array([1e-300, 1e-40, 1e-8])[rng.integers(0, 3, 50)][:, None]
+    tiny[:, 0] = 1.0 - tiny[:, 1:].sum(axis=1)
+    rows.append(tiny)
+    p = np.concatenate(rows).astype(dtype)
+    sub = np.finfo(dtype).smallest_subnormal
+    p[-5:, 1] = sub
+    scale = rng.choice([1.0 - 0.9 * tolerance, 1.0, 1.0 + 0.9 * tolerance], p.shape[0])
+    return (p.astype(np.float64) * scale[:, None]).astype(dtype)
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+@pytest.mark.parametrize("k, background", [(3, [0]), (5, [0, 1]), (20, [0]), (64, [0, 3])])
+@pytest.mark.parametrize("epsilon", [1e-4, 1e-3, 0.5])
+def test_float32_kl_estimate_stays_inside_its_band(dtype, k, background, epsilon):
+    from hcp._validation import SUM_TOLERANCE, check_probabilities
+    from hcp.hierarchical import _Float32KL
+    from hcp.scores import kl_scores
+
+    p = check_probabilities(awkward_rows(k, dtype, seed=k))
+    estimate = _Float32KL(k, np.array(background), np.log(epsilon),
+                          SUM_TOLERANCE[np.dtype(dtype)])
+    error = np.abs(estimate(p).astype(np.float64) - kl_scores(p, background, epsilon))
+    # The band is 1024 times a first-order bound; the error stays far inside even that bound.
+    assert error.max() <= estimate.band / 64, (error.max(), estimate.band)
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+@pytest.mark.parametrize("background", [[0], [0, 1]])
+def test_kl_gate_decides_like_the_plain_scores_at_the_band_edges(dtype, background):
+    # Gates placed where rows' float32 estimates sit exactly on the band's edges, on rows'
+    # exact scores and next to them: every row is decided as by its float64 score.
+    from hcp._validation import SUM_TOLERANCE
+    from hcp.hierarchical import _Float32KL
+
+    k = 8
+    p = awkward_rows(k, dtype, seed=3)
+    y = np.r_[np.arange(k), np.full(p.shape[0] - k, k - 1)]
+    model = HierarchicalConformalClassifier(alpha=0.3, rare_classes=[k - 1],
+                                            empty_class=background).fit(p, y)
+    plain = model._label_free_scores(p)
+    estimate = _Float32KL(k, np.array(background), np.log(model.epsilon),
+                          SUM_TOLERANCE[np.dtype(dtype)])
+    approximate = estimate(p).astype(np.float64)
+    picks = np.random.default_rng(0).choice(p.shape[0], 12, replace=False)
+    gates = np.concatenate([approximate[picks] - estimate.band, approximate[picks] + estimate.band,
+                            plain[picks], np.nextafter(plain[picks], -np.inf)])
+    for gate in gates:
+        model.occupied_thresholds_[k - 1] = gate
+        np.testing.assert_array_equal(model.predict_occupied(p), plain <= gate)

@@ -113,3 +113,30 @@ def test_bad_input(call, message):
 def test_alpha_type_error():
     with pytest.raises(TypeError, match="alpha"):
         conformal_quantile([0.1], "0.1")
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(0, 400), n_groups=st.integers(1, 6),
+       dominant=st.floats(0.0, 1.0), given_counts=st.booleans(), negatives=st.booleans())
+def test_kth_smallest_by_group_with_a_dominant_group_equals_sorting(
+        seed, n, n_groups, dominant, given_counts, negatives):
+    # One group holding most rows is selected among all rows with the others masked: the
+    # values must be those of sorting each group, with ties, +inf scores and unused rows.
+    rng = np.random.default_rng(seed)
+    groups = np.where(rng.random(n) < dominant, 0, rng.integers(0, n_groups, n))
+    if negatives:
+        groups[rng.random(n) < 0.2] = -1
+    scores = np.where(rng.random(n) < 0.5, rng.random(n).round(2),  # ties
+                      rng.choice(np.array([0.0, 0.25, 0.5, 1.0, np.inf]), n))
+    counts = np.bincount(groups[groups >= 0], minlength=n_groups)
+    ranks = rng.integers(0, np.maximum(counts, 1) + 2)
+    got = kth_smallest_by_group(scores, groups, ranks, n_groups,
+                                counts if given_counts else None)
+    for g in range(n_groups):
+        members = np.sort(scores[groups == g])
+        if ranks[g] == 0:
+            assert np.isnan(got[g])
+        elif ranks[g] > members.shape[0]:
+            assert got[g] == np.inf
+        else:
+            assert got[g] == members[ranks[g] - 1]

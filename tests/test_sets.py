@@ -160,3 +160,57 @@ def test_probabilities_below_1e_16_give_the_float64_sets_promptly(make_model, dt
         model = make_model(None).fit(p[:200], y[:200])
         sets = model.predict_set(p[200:])
     np.testing.assert_array_equal(sets, expected_sets(model, p[200:]))
+
+
+def adversarial_block(dtype, floors, rows=300, seed=0):
+    """Rows of the floors themselves, their neighbours, zeros, subnormals, ones and noise."""
+    rng = np.random.default_rng(seed)
+    kind = np.dtype(dtype).type
+    k = floors.shape[0]
+    finite = np.where(np.isfinite(floors), floors, kind(0.5)).astype(dtype)
+    pool = np.concatenate([
+        finite, np.nextafter(finite, kind(np.inf)), np.nextafter(finite, kind(-np.inf)),
+        np.array([0.0, -0.0, 1.0, np.finfo(dtype).smallest_subnormal], dtype=dtype),
+        rng.random(40).astype(dtype),
+    ])
+    block = rng.choice(pool, size=(rows, k)).astype(dtype)
+    block[:5] = finite  # every entry exactly on its floor
+    return block
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+@pytest.mark.parametrize("layout", ["C", "F", "view"])
+def test_floor_comparison_equals_broadcast_comparison(dtype, layout):
+    from hcp._sets import FloorComparison
+
+    thresholds = np.array([0.25, 1.0, np.inf, -np.inf, 0.5, 1e-3, 0.0, 0.9, 2.0, 0.125])
+    floors = lac_floors(thresholds, dtype)
+    block = adversarial_block(dtype, floors)
+    if layout == "F":
+        block = np.asfortranarray(block)
+    elif layout == "view":
+        wide = np.zeros((block.shape[0], 2 * block.shape[1]), dtype=dtype)
+        wide[:, ::2] = block
+        block = wide[:, ::2]
+    compare = FloorComparison(floors, block_rows=64)  # blocks longer than the tile, too
+    want = block >= floors[None, :]
+    np.testing.assert_array_equal(compare(block), want)
+    out = np.ones((block.shape[0] + 4, block.shape[1]), dtype=bool)
+    assert compare(block, out[2:-2]) is not None
+    np.testing.assert_array_equal(out[2:-2], want)
+    assert out[:2].all() and out[-2:].all()  # nothing written outside ``out``
+    np.testing.assert_array_equal(compare(block[:0]), want[:0])
+
+
+@pytest.mark.parametrize("contiguous", [True, False])
+def test_row_fill_sets_every_row_to_the_pattern(contiguous):
+    from hcp._sets import RowFill
+
+    pattern = np.array([True, False, False, True, False])
+    fill = RowFill(pattern, block_rows=3)
+    out = np.zeros((7, 10), dtype=bool)
+    target = out[:, :5] if not contiguous else np.zeros((7, 5), dtype=bool)
+    fill(target)
+    np.testing.assert_array_equal(target, np.tile(pattern, (7, 1)))
+    if not contiguous:
+        assert not out[:, 5:].any()
