@@ -118,7 +118,9 @@ def float16_codes(probabilities: np.ndarray, labels: np.ndarray) -> np.ndarray:
     [0.25, 0.5]
     """
     n, k = probabilities.shape
-    flat = np.ascontiguousarray(probabilities).reshape(-1)
+    if not probabilities.flags.c_contiguous:  # e.g. F-ordered rows of a voxel volume
+        return probabilities[np.arange(n), labels].view(np.uint16)
+    flat = probabilities.reshape(-1)
     return flat[np.arange(0, n * k, k, dtype=np.int64) + labels].view(np.uint16)
 
 

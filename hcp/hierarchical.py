@@ -168,7 +168,16 @@ class _Float32KL:
         self.band = 1024.0 * first_order
 
     def __call__(self, rows: np.ndarray) -> np.ndarray:
-        q = rows.astype(np.float32, copy=False)
+        if rows.dtype == np.float16:
+            # (bits << 13) read as float32 is the float16 value times 2^-112, exactly
+            # (subnormals included; the sign bit is dropped, so -0 reads as +0): several times
+            # faster than numpy's float16 conversion.
+            q = (rows.view(np.uint16) & np.uint16(0x7FFF)).astype(np.uint32)
+            q <<= np.uint32(13)
+            q = q.view(np.float32)
+            q *= np.float32(2.0**112)
+        else:
+            q = rows.astype(np.float32, copy=False)
         terms = np.maximum(q, np.finfo(np.float32).tiny)
         np.log(terms, out=terms)
         terms *= q

@@ -101,9 +101,11 @@ def lac_scores(probabilities: Any, labels: Any = None) -> np.ndarray:
     probabilities = np.asarray(probabilities)
     labels = np.asarray(labels, dtype=np.int64)
     n, k = probabilities.shape
-    # Flat gather: ~25 % faster than P[arange(n), labels] on (n, 20) rows.
-    flat = np.ascontiguousarray(probabilities).reshape(-1)
-    picked = flat[np.arange(0, n * k, k, dtype=np.int64) + labels]
+    if probabilities.flags.c_contiguous:
+        # Flat gather: ~25 % faster than P[arange(n), labels] on (n, 20) rows.
+        picked = probabilities.reshape(-1)[np.arange(0, n * k, k, dtype=np.int64) + labels]
+    else:  # other layouts without a copy of the whole array
+        picked = probabilities[np.arange(n), labels]
     return 1.0 - picked.astype(np.float64)
 
 

@@ -325,6 +325,7 @@ def awkward_rows(k, dtype, seed):
     p = np.concatenate(rows).astype(dtype)
     sub = np.finfo(dtype).smallest_subnormal
     p[-5:, 1] = sub
+    p[-8:-5, 1] = -0.0  # a negative zero, which validation lets through
     scale = rng.choice([1.0 - 0.9 * tolerance, 1.0, 1.0 + 0.9 * tolerance], p.shape[0])
     return (p.astype(np.float64) * scale[:, None]).astype(dtype)
 

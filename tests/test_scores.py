@@ -220,3 +220,18 @@ def test_kl_zero_probabilities_are_fine():
 def test_bad_input(call, message):
     with pytest.raises((ValueError, TypeError), match=message):
         call()
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+def test_label_scores_and_codes_of_any_layout_equal_those_of_c_rows(dtype):
+    from hcp.calibration import float16_codes
+
+    rng = np.random.default_rng(8)
+    p = rng.dirichlet(np.ones(5), 40).astype(dtype)
+    y = rng.integers(0, 5, 40)
+    wide = np.zeros((40, 10), dtype=dtype)
+    wide[:, ::2] = p
+    for layout in (np.asfortranarray(p), wide[:, ::2]):
+        assert lac_scores(layout, y).tobytes() == lac_scores(p, y).tobytes()
+        if dtype == np.float16:
+            np.testing.assert_array_equal(float16_codes(layout, y), float16_codes(p, y))

@@ -146,6 +146,7 @@ def grid_to_rows(
     *,
     logits: bool = False,
     ignore_index: int = 255,
+    order: str = "C",
 ) -> GridRows:
     """Turn a ``(K, X, Y, Z)`` volume into ``(n, K)`` rows of the voxels that count.
 
@@ -171,6 +172,11 @@ def grid_to_rows(
         input).
     ignore_index : int, default 255
         Label value of voxels that are never calibrated on nor scored.
+    order : {"C", "F"}, default "C"
+        Memory layout of the rows. ``"F"`` gives the transpose of a C-contiguous ``(K, n)``
+        array: the kept voxels are gathered one class plane at a time, which reads the volume
+        in order and costs about 30 % less than gathering whole rows. The values are the
+        same either way (with ``logits=True`` the softmax is taken on C-ordered rows).
 
     Returns
     -------
@@ -193,9 +199,38 @@ def grid_to_rows(
     index of its own namespace on its device (with ``logits=True`` the softmax is the
     device's, whose ``exp`` may differ from numpy's in the last bit).
     """
+    if order not in ("C", "F"):
+        raise ValueError(f"order: expected 'C' or 'F', got {order!r}")
     xp = foreign_namespace(probs)
     if xp is not None:
         return _grid_to_rows_on_device(probs, labels, valid, logits, ignore_index, xp)
+    return _grid_to_rows(probs, labels, valid, logits, ignore_index, order, None)
+
+
+class PlaneBuffer:
+    """Memory reused for the F-ordered rows of one scan after another.
+
+    A fresh array of tens of MB per scan is mapped anew by the allocator and costs a page
+    fault per 4 KiB on first write (about a quarter of a gather's time); reused memory does
+    not. The rows of a scan are overwritten when the next scan is gathered into the buffer.
+    """
+
+    def __init__(self) -> None:
+        self.memory: np.ndarray | None = None
+
+    def take(self, columns: np.ndarray, index: np.ndarray) -> np.ndarray:
+        """``np.take(columns, index, axis=1)`` as a C-contiguous ``(K, n)`` view of the buffer."""
+        size = columns.shape[0] * index.shape[0]
+        if self.memory is None or self.memory.dtype != columns.dtype or self.memory.size < size:
+            self.memory = np.empty(size, dtype=columns.dtype)
+        out = self.memory[:size].reshape(columns.shape[0], index.shape[0])
+        # The indices are in range; mode="clip" spares numpy's buffered copy that "raise" makes.
+        return np.take(columns, index, axis=1, out=out, mode="clip")
+
+
+def _grid_to_rows(probs: Any, labels: Any, valid: Any, logits: bool, ignore_index: int,
+                  order: str, buffer: PlaneBuffer | None) -> GridRows:
+    """:func:`grid_to_rows` of a numpy volume; F-ordered rows go into ``buffer`` if given."""
     volume = _check_volume(probs, "probs")
     n_classes = volume.shape[0]
     grid_shape = volume.shape[1:]
@@ -231,9 +266,19 @@ def grid_to_rows(
     # (K, V) -> (V, K) is a free view; fancy indexing on its first axis gathers the kept
     # voxels straight into a C-contiguous (n, K) block: one pass over the kept bytes.
     columns = volume.reshape(n_classes, n_voxels)
-    rows = columns.T[index] if keep is not None else np.ascontiguousarray(columns.T)
+    if order == "F" and not logits:
+        # One gather per class plane, each reading the plane in order.
+        if buffer is not None:
+            rows = buffer.take(columns, index).T
+        else:
+            rows = (np.take(columns, index, axis=1) if keep is not None
+                    else np.array(columns)).T
+    else:
+        rows = columns.T[index] if keep is not None else np.ascontiguousarray(columns.T)
     if logits:
         rows = softmax(rows, axis=1)
+        if order == "F":
+            rows = np.asfortranarray(rows)
     kept_labels = None if label_array is None else label_array.reshape(-1)[index]
     return GridRows(rows, kept_labels, index)
 

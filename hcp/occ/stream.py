@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from hcp._array_api import device_of, foreign_namespace
-from hcp.occ.grid import grid_to_rows, rows_to_grid
+from hcp.occ.grid import PlaneBuffer, _grid_to_rows, grid_to_rows, rows_to_grid
 from hcp.occ.sets import pack_sets, packed_dtype
 from hcp.streaming import fit_streaming
 
@@ -52,12 +52,18 @@ class LazyScans:
 
 
 class _ScanRows:
-    """Re-iterable view of scans as calibration row chunks."""
+    """Re-iterable view of scans as calibration row chunks.
+
+    The rows of a scan live in memory reused for the next scan (:class:`PlaneBuffer`): a
+    consumer (:func:`hcp.streaming.fit_streaming`) is done with a chunk before it asks for
+    the next one.
+    """
 
     def __init__(self, scans: Iterable, logits: bool, ignore_index: int,
                  classes: np.ndarray | None = None):
         self.scans, self.logits, self.ignore_index = scans, logits, ignore_index
         self.classes = classes  # only voxels labelled with one of these (None: all)
+        self.buffer = PlaneBuffer()
 
     def restrict_labels(self, mask: np.ndarray) -> _ScanRows:
         """The same scans, yielding only the voxels whose label is in ``mask``."""
@@ -75,14 +81,32 @@ class _ScanRows:
                 raise ValueError(f"scans: item {index} has no labels; calibration needs them")
             if self.classes is not None:
                 labels = np.asarray(labels)
-                wanted = np.isin(labels, self.classes)
+                wanted = _labelled_with(labels, self.classes)
                 valid = wanted if valid is None else np.asarray(valid) & wanted
             try:
-                rows = grid_to_rows(probs, labels, valid, logits=self.logits,
-                                    ignore_index=self.ignore_index)
+                if foreign_namespace(probs) is None and not self.logits and self.classes is None:
+                    # Every kept voxel: class planes gathered one at a time (F-ordered rows,
+                    # which the stages read as they are) are the cheaper gather from a volume.
+                    # A pass over a few classes' voxels gathers C-ordered rows, which its stage
+                    # gathers from again.
+                    rows = _grid_to_rows(probs, labels, valid, False, self.ignore_index, "F",
+                                         self.buffer)
+                else:
+                    rows = grid_to_rows(probs, labels, valid, logits=self.logits,
+                                        ignore_index=self.ignore_index)
             except (ValueError, TypeError) as error:
                 raise type(error)(f"scan {index}: {error}") from None
             yield rows.rows, rows.labels
+
+
+def _labelled_with(labels: np.ndarray, classes: np.ndarray) -> np.ndarray:
+    """``np.isin(labels, classes)``; for 8- and 16-bit unsigned labels one lookup in a table
+    of every label value (np.isin sorts or compares once per class)."""
+    if labels.dtype in (np.uint8, np.uint16):
+        table = np.zeros(1 << (8 * labels.dtype.itemsize), dtype=bool)
+        table[classes[classes < table.shape[0]]] = True
+        return table[labels]
+    return np.isin(labels, classes)
 
 
 def fit_stream(estimator: Any, scans: Iterable, *, logits: bool = False,

@@ -223,3 +223,46 @@ def test_rows_to_grid_rejects_unrepresentable_fill():
 def test_rows_to_grid_rejects_3d_values():
     with pytest.raises(ValueError, match="values: expected shape"):
         rows_to_grid(np.zeros((1, 2, 2)), np.array([0]), (2,))
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+@pytest.mark.parametrize("masks", ["none", "labels", "labels+valid"])
+@pytest.mark.parametrize("logits", [False, True])
+def test_f_ordered_rows_hold_the_same_values(dtype, masks, logits):
+    rng = np.random.default_rng(4)
+    probs = _volume(rng, dtype=dtype)
+    labels = valid = None
+    if masks != "none":
+        labels = rng.integers(0, 4, size=(3, 5, 2)).astype(np.uint8)
+        labels[rng.random((3, 5, 2)) < 0.3] = 255
+    if masks == "labels+valid":
+        valid = rng.random((3, 5, 2)) < 0.7
+    c_rows = grid_to_rows(probs, labels, valid, logits=logits)
+    f_rows = grid_to_rows(probs, labels, valid, logits=logits, order="F")
+    assert f_rows.rows.flags.f_contiguous and f_rows.rows.dtype == c_rows.rows.dtype
+    assert f_rows.rows.tobytes(order="C") == c_rows.rows.tobytes()
+    np.testing.assert_array_equal(f_rows.index, c_rows.index)
+    if labels is not None:
+        np.testing.assert_array_equal(f_rows.labels, c_rows.labels)
+
+
+def test_plane_buffer_is_reused_and_grows():
+    from hcp.occ.grid import PlaneBuffer
+
+    rng = np.random.default_rng(5)
+    buffer = PlaneBuffer()
+    columns = rng.random((3, 50)).astype(np.float32)
+    first = buffer.take(columns, np.array([0, 7, 49]))
+    memory = buffer.memory
+    np.testing.assert_array_equal(first, columns[:, [0, 7, 49]])
+    second = buffer.take(columns, np.array([1, 2]))
+    assert buffer.memory is memory  # smaller: the same memory
+    np.testing.assert_array_equal(second, columns[:, [1, 2]])
+    third = buffer.take(columns, np.arange(50))
+    np.testing.assert_array_equal(third, columns)
+    assert third.flags.c_contiguous
+
+
+def test_rejects_unknown_order():
+    with pytest.raises(ValueError, match="order"):
+        grid_to_rows(np.full((2, 1, 1, 1), 0.5), order="A")

@@ -95,3 +95,36 @@ def test_bad_scans():
         fit_stream(hcp.SplitConformalClassifier(), [probs])
     with pytest.raises(ValueError, match="scan 1:"):
         fit_stream(hcp.SplitConformalClassifier(), [(probs, labels), (probs, labels[:2])])
+
+
+@pytest.mark.parametrize("make_model", [
+    lambda: hcp.SplitConformalClassifier(alpha=0.1, score="aps",
+                                         score_params={"randomized": True, "random_state": 3}),
+    lambda: hcp.ClassConditionalConformalClassifier(alpha=0.2, score="raps"),
+    lambda: hcp.HierarchicalConformalClassifier(alpha=0.2, rare_classes=[4, 5],
+                                                geometric_score="lac", empty_class=[0, 1]),
+])
+@pytest.mark.parametrize("dtype", [np.float16, np.float64])
+def test_fit_stream_scores_f_ordered_scan_rows_like_the_rows_in_memory(make_model, dtype):
+    # fit_stream gathers each scan's class planes into reused memory (F-ordered rows); every
+    # score, of any kind and dtype, must be that of the C-ordered rows fit sees.
+    rng = np.random.default_rng(7)
+    scans = [random_scan(rng, s, dtype=dtype) for s in [(9, 7, 4), (4, 4, 2), (10, 8, 3)]]
+    rows = [grid_to_rows(p, y, v) for p, y, v in scans]
+    P = np.concatenate([r.rows for r in rows])
+    y = np.concatenate([r.labels for r in rows])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        streamed = fit_stream(make_model(), scans, max_candidates=7)
+        memory = make_model().fit(P, y)
+    assert streamed.to_json() == memory.to_json()
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.int64])
+def test_label_lookup_equals_isin(dtype):
+    from hcp.occ.stream import _labelled_with
+
+    rng = np.random.default_rng(2)
+    labels = rng.integers(0, 300 if dtype != np.uint8 else 256, size=(7, 5, 3)).astype(dtype)
+    classes = np.array([0, 3, 17, 255, 299, 70000])
+    np.testing.assert_array_equal(_labelled_with(labels, classes), np.isin(labels, classes))
