@@ -337,10 +337,16 @@ def _pixel_lines(camera: _Camera, frames: slice, rows: slice) -> tuple[Tensor, T
     return start.reshape(3, -1), slope.reshape(3, -1)
 
 
-# Rows of the per-row table (see _Rays.table): a row is one (axis i, ray) pair, and holds the
-# constants of its own axis i, of the two other axes k = i + 1 and i + 2 (mod 3), and of its ray.
-_P, _S, _A, _INV, _D, _N = range(6)  # own axis
-_O1, _O2, _OTHR = 6, 12, 18  # a, b, 1/b, s, low, high of axis i + 1, then of i + 2; 2 thresholds
+# Rows of the per-row table (see _Rays.table): a row is one (axis i, ray) pair. Its first
+# _OTHER rows are the constants of axis i that the rows of the ray's two other axes need
+# (copied into their blocks _O1 and _O2); the traversal gathers the rows from _OWN on, and
+# numbers them from there: the constants of its own axis i, of the two other axes k = i + 1
+# and i + 2 (mod 3), and of its ray.
+_OWN = 3
+_OTHER = 6  # b, low, high, a, 1/b, s (low, high: the range of the plane after the voxel)
+_A, _INV, _S, _P, _D, _N = range(6)  # own axis; _A, _INV, _S are rows 3 .. 5 of the table
+_O1, _O2 = 6, 12  # b, low, high, a, 1/b, s of axis i + 1, then of i + 2
+_OTHR = 18  # 2 thresholds of the tie rule (see _traverse)
 _END, _SCALE, _OFFSET, _END_FREE = range(20, 24)  # the ray
 _N_FIELDS = 24
 # Rows of the per-row index table: base flat index, s_i * stride_i, the other axes' strides.
@@ -358,15 +364,15 @@ class _Rays:
 
     offset: int  # flat index (into B*H*W) of the chunk's first pixel
     n_rays: int
-    # (24, 3R), column axis * R + ray. Own axis i: the first plane P crossed, the direction
-    # s (+1 up, also for b == 0), a, 1/b (huge where b == 0), the spacing |1/b| of crossings
-    # and their number. Each other axis k: a, b, 1/b, s, the range of the plane after the
-    # ray's voxel (the voxel range shifted by (s + 1) / 2), and the threshold of the tie
-    # rule (see _traverse). The ray: z_1, erfc scale and offset, whether z_1 = d + k sigma.
+    # (24, 3R), column axis * R + ray. Own axis i: a, 1/b (huge where b == 0), the direction
+    # s (+1 up, also for b == 0), the first plane P crossed, the spacing |1/b| of crossings
+    # and their number. Each other axis k: b, the range of the plane after the ray's voxel
+    # (the voxel range shifted by (s + 1) / 2), a, 1/b, s. The thresholds of the tie rule
+    # (see _traverse). The ray: z_1, erfc scale and offset, whether z_1 = d + k sigma.
     table: Tensor
     index_table: Tensor  # (4, 3R) index dtype: see _BASE, _STEP, _OSTRIDE
-    pieces_per_row: Tensor  # (3R,) int64
-    first_piece: Tensor  # (3R,) int64: the row's first piece
+    pieces_per_row: Tensor  # (3R,) int32
+    first_slot: Tensor  # (3R,) int64: _PIECE times the row's first piece
     erfc_scale: Tensor  # Φ((z - d) / σ) = erfc(z * erfc_scale + erfc_offset) / 2
     erfc_offset: Tensor
     first_index: Tensor  # flat voxel index of the segment that starts at z_0 (index dtype)
@@ -376,14 +382,14 @@ class _Rays:
     first_end_is_free: Tensor
 
 
-def _inverse_slope(slope: Tensor) -> Tensor:
+def _inverse_slope(slope: Tensor, out: Tensor) -> Tensor:
     """``1 / b``, with ``b = ±0`` (and overflow) mapped to a huge finite number.
 
     A finite stand-in for infinity keeps ``(m - a) / b`` free of ``0 * inf = NaN`` for rays
     that lie inside a plane; every depth it produces is far beyond any window.
     """
     huge = torch.finfo(slope.dtype).max / 8
-    return torch.add(slope, 0.0).reciprocal_().clamp_(-huge, huge)  # + 0.0 turns -0 into +0
+    return torch.add(slope, 0.0, out=out).reciprocal_().clamp_(-huge, huge)  # + 0.0: -0 -> +0
 
 
 def _index_dtype(dtype: torch.dtype, n_indices: int) -> torch.dtype:
@@ -412,7 +418,12 @@ def _plan(
     # planes of an axis (b = 0, 1/b huge) needs no case of its own: its two plane depths are
     # ±huge (inside the slab) or of one sign (outside: the box is never entered).
     cells, strides = camera.constants[0], camera.constants[1]  # (3, 1) each
-    inverse_slope = _inverse_slope(slope)
+    # The table is written in place as the plan goes: no copies, few fresh allocations (a
+    # fresh large tensor costs its page faults, about as much as a pass over it).
+    table = slope.new_empty(_OWN + _N_FIELDS, 3, n_rays)
+    source, own = table[:_OTHER], table[_OWN:]
+    table[0] = slope
+    inverse_slope = _inverse_slope(slope, out=own[_INV])
     at_low = start.neg().mul_(inverse_slope)
     at_high = (cells - start).mul_(inverse_slope)
     enter = torch.minimum(at_low, at_high).amax(0)
@@ -421,12 +432,15 @@ def _plan(
     window_low = torch.add(depth, spread, alpha=-truncate)
     window_high = torch.add(depth, spread, alpha=truncate)
     z_start = torch.maximum(window_low.clamp_min(0), enter)
-    z_end = torch.minimum(window_high, leave)
+    z_end = torch.minimum(window_high, leave, out=own[_END, 0])
     empty = torch.ge(z_start, z_end).logical_or_(unusable)
     z_start.masked_fill_(empty, 0.0)
     z_end.masked_fill_(empty, 0.0)
+    own[_END, 1:] = z_end  # the same for the three rows of a ray
     start_is_free = torch.ge(window_low, enter.clamp_min_(0)).masked_fill_(empty, False)
-    end_is_free = torch.le(window_high, leave).masked_fill_(empty, False)
+    end_is_free = torch.le(window_high, leave)
+    end_is_free.masked_fill_(empty, False)
+    del window_low, window_high, enter, leave
 
     # Voxels at both window ends, and the arithmetic progressions of plane crossings.
     top = cells - 1
@@ -435,8 +449,12 @@ def _plan(
     last_voxel = torch.addcmul(start, slope, z_end).floor_().clamp_min_(0)
     torch.minimum(last_voxel, top, out=last_voxel)
     lift = (slope >= 0).to(slope.dtype)  # (s + 1) / 2: the plane after voxel v is v + lift
-    first_plane = first_voxel + lift
+    first_plane = torch.add(first_voxel, lift, out=own[_P])
     first_crossing = (first_plane - start).mul_(inverse_slope)
+    torch.minimum(first_voxel, last_voxel, out=table[1]).add_(lift)
+    torch.maximum(first_voxel, last_voxel, out=table[2]).add_(lift)
+    torch.sub(last_voxel, first_voxel, out=own[_N]).abs_()
+    del last_voxel
 
     n_frames = frames.stop - frames.start
     if n_frames == 1:
@@ -449,29 +467,27 @@ def _plan(
     voxel_offset = first_voxel.to(index_dtype) * index_strides
     first_index = voxel_offset.sum(0).add_(frame_base)
     nearest = first_crossing.amin(0)
+    del first_crossing
     first_end = torch.minimum(nearest, z_end)
     first_end_is_free = torch.ge(nearest, z_end).logical_and_(end_is_free)
     torch.maximum(first_end, z_start, out=first_end)
+    own[_END_FREE] = end_is_free
 
-    erfc_scale = spread.mul(-math.sqrt(2.0)).reciprocal_()
-    erfc_offset = depth * -erfc_scale
+    erfc_scale = torch.mul(spread, -math.sqrt(2.0), out=own[_SCALE, 0]).reciprocal_()
+    erfc_offset = torch.mul(depth, erfc_scale, out=own[_OFFSET, 0]).neg_()
+    own[_SCALE, 1:] = erfc_scale
+    own[_OFFSET, 1:] = erfc_offset
 
-    # Per axis (3, R) blocks; row (i, r) of the table reads its own axis from block i and
-    # the other axes from blocks i + 1 and i + 2, i.e. from the blocks rolled by 1 and 2.
-    direction = lift.mul(2).sub_(1)
-    low = torch.minimum(first_voxel, last_voxel).add_(lift)
-    high = torch.maximum(first_voxel, last_voxel).add_(lift)
-    table = slope.new_empty(_N_FIELDS, 3, n_rays)
-    torch.stack([first_plane, direction, start, inverse_slope], out=table[_P:_D])
-    torch.abs(inverse_slope, out=table[_D])
-    torch.sub(last_voxel, first_voxel, out=table[_N]).abs_()
-    others = torch.stack([start, slope, inverse_slope, direction, low, high])  # (6, 3, R)
-    table[_O1:_O2] = others.roll(-1, dims=1)
-    table[_O2:_OTHR] = others.roll(-2, dims=1)
-    table[_OTHR:_END] = camera.constants[2:4]
-    for row, value in zip(range(_END, _N_FIELDS), (z_end, erfc_scale, erfc_offset, end_is_free),
-                          strict=True):
-        table[row] = value  # the same for the three rows of a ray
+    own[_A] = start
+    direction = torch.mul(lift, 2, out=own[_S]).sub_(1)
+    torch.abs(inverse_slope, out=own[_D])
+    own[_OTHR:_END] = camera.constants[2:4]
+    # the blocks of the other axes: row (i, r) reads the source rows (i + 1, r) and (i + 2, r)
+    first_other, second_other = own[_O1:_O2], own[_O2:_OTHR]
+    first_other[:, :2] = source[:, 1:]
+    first_other[:, 2] = source[:, 0]
+    second_other[:, 0] = source[:, 2]
+    second_other[:, 1:] = source[:, :2]
 
     # flat index = base + s_i stride_i j + Σ_{k≠i} w_k stride_k, w_k the plane after the
     # ray's voxel along k: base = frame + v_i stride_i + s_i stride_i - Σ_{k≠i} lift_k stride_k
@@ -482,15 +498,17 @@ def _plan(
     base.sub_(lift_offset.sum(0).sub_(frame_base))
     index_table[_OSTRIDE:] = camera.constants[4:6]
 
-    pieces = table[_N].to(torch.int64).add_(_PIECE - 1).div_(_PIECE, rounding_mode="floor")
-    pieces = pieces.view(-1)
+    # ceil(n / _PIECE) in floats: exact (a quotient of small integers that is not an integer
+    # lies at least 1 / _PIECE from one), and far cheaper than an integer division
+    pieces = torch.add(own[_N], _PIECE - 1).div_(_PIECE).floor_()
+    pieces = pieces.view(-1).to(torch.int32)
     return _Rays(
         offset=0,
         n_rays=n_rays,
-        table=table.view(_N_FIELDS, 3 * n_rays),
+        table=own.view(_N_FIELDS, 3 * n_rays),
         index_table=index_table.view(_N_INDEX_FIELDS, 3 * n_rays),
         pieces_per_row=pieces,
-        first_piece=pieces.cumsum(0).sub_(pieces),
+        first_slot=pieces.cumsum(0).sub_(pieces).mul_(_PIECE),
         erfc_scale=erfc_scale,
         erfc_offset=erfc_offset,
         first_index=first_index,
@@ -507,7 +525,7 @@ class _Segments(NamedTuple):
     padding: Tensor  # (_PIECE, n) bool
     at_window_end: Tensor | None  # (_PIECE, n) bool, only for the gradient
     fields: Tensor  # (24, 1, n): the rows' constants, see _Rays.table
-    rows: Tensor  # (n,) the pieces' rows
+    rows: Tensor  # (n,) int32: the pieces' rows
 
 
 class _Workspace:
@@ -534,8 +552,7 @@ class _Workspace:
 class _Pieces(NamedTuple):
     """The pieces of a plan: ``_PIECE`` consecutive crossings of one row each."""
 
-    rows: Tensor  # (V,) int64: the row (into the plan's table) of each piece
-    first_j: Tensor  # (V,) j of the piece's first crossing, as a float
+    rows: Tensor  # (V,) int32: the row (into the plan's table) of each piece
 
 
 def _traverse(rays: _Rays, pieces: _Pieces, chunk: slice, scratch: int,
@@ -560,16 +577,21 @@ def _traverse(rays: _Rays, pieces: _Pieces, chunk: slice, scratch: int,
     """
     rows = pieces.rows[chunk]
     n = rows.numel()
-    fields = work.take("fields", (_N_FIELDS, 1, n), rays.table.dtype)
+    dtype = rays.table.dtype
+    fields = work.take("fields", (_N_FIELDS, 1, n), dtype)
     torch.index_select(rays.table, 1, rows, out=fields.view(_N_FIELDS, n))
+    other = fields[_O1:_OTHR].view(2, _OTHER, 1, n).transpose(0, 1)  # (6, 2, 1, n)
+    other_b, low, high, other_a, other_inverse, other_direction = other.unbind(0)
     index_fields = work.take("index_fields", (_N_INDEX_FIELDS, 1, n), rays.index_table.dtype)
     torch.index_select(rays.index_table, 1, rows, out=index_fields.view(_N_INDEX_FIELDS, n))
-    other = fields[_O1:_OTHR].view(2, 6, 1, n).transpose(0, 1)  # (6, 2, 1, n)
-    other_a, other_b, other_inverse, other_direction, low, high = other.unbind(0)
     threshold = fields[_OTHR:_END].view(2, 1, n)
-    dtype = fields.dtype
+    # j of each slot: the piece's first slot minus the row's first slot, plus the column
+    first_j = work.take("first_j", (n,), rays.first_slot.dtype)
+    torch.arange(chunk.start * _PIECE, chunk.stop * _PIECE, _PIECE, out=first_j)
+    row_first = work.take("row_first", (n,), rays.first_slot.dtype)
+    first_j.sub_(torch.index_select(rays.first_slot, 0, rows, out=row_first))
     j = work.take("j", (_PIECE, n), dtype)
-    torch.add(pieces.first_j[chunk], work.columns, out=j)  # (_PIECE, n): j of each slot
+    torch.add(first_j, work.columns, out=j)
 
     # z = (p - a_i) / b_i for the plane p = P_i + s_i j, the same expression the crossings of
     # other axes use for this plane; start and end depths side by side, so that the Gaussian
@@ -671,9 +693,7 @@ def _plans(settings: _Settings, mean: Tensor, sigma: Tensor
             values = total.tolist()
         n_pieces = int(values[0])
         piece_rows = torch.repeat_interleave(rays.pieces_per_row, output_size=n_pieces)
-        first_j = torch.arange(n_pieces, device=piece_rows.device)
-        first_j.sub_(rays.first_piece.index_select(0, piece_rows)).mul_(_PIECE)
-        yield rays, _Pieces(piece_rows, first_j.to(mean.dtype)), n_pieces
+        yield rays, _Pieces(piece_rows), n_pieces
 
 
 def _chunks(n_pieces: int, crossing_chunk: int) -> Iterator[slice]:
@@ -931,7 +951,7 @@ def ray_voxel_crossings(
             z, end = depths.unbind(0)
             mass = _twice_mass(z, end, fields[_SCALE], fields[_OFFSET])
             keep = ~padding
-            ray = (rows.remainder(rays.n_rays) + rays.offset).expand_as(z)
+            ray = (rows.remainder(rays.n_rays).to(torch.int64) + rays.offset).expand_as(z)
             parts.append((index[keep].to(torch.int64), ray[keep], z[keep], end[keep],
                           mass[keep] * 0.5))
     voxel, ray, z_start, z_end, mass = (torch.cat(column) for column in zip(*parts, strict=True))
