@@ -333,9 +333,10 @@ def _targets(seconds: dict[str, float]) -> list[str]:
     if "torchcp_scp" in seconds:
         ratio = seconds["torchcp_scp"] / seconds["hcp_scp"]
         out.append(check("TorchCP / SCP ≥ 1.5:", ratio, ratio >= 1.5))
-    for name, label in (("hcp_scp", "SCP"), ("hcp_cccp", "CCCP")):
+    for name, label, goal in (("hcp_scp", "SCP", 2), ("hcp_cccp", "CCCP", 2),
+                              ("hcp_hcp", "HCP", 3)):
         ratio = seconds[name] / floor
-        out.append(check(f"{label} / floor ≤ 2:", ratio, ratio <= 2))
+        out.append(check(f"{label} / floor ≤ {goal}:", ratio, ratio <= goal))
     ratio = seconds["hcp_hcp"] / seconds["hcp_cccp"]
     out.append(check("HCP / CCCP ≤ 2:", ratio, ratio <= 2))
     return out
@@ -351,6 +352,8 @@ def report(result: dict) -> str:
     ...           "seconds": {"floor": 1.0, "hcp_scp": 2.0, "hcp_cccp": 3.0, "hcp_hcp": 4.5},
     ...           "times": {}, "identical_sets": {}, "skipped": {}, "versions": {}}
     >>> "HCP / CCCP ≤ 2: 1.50 (met)" in report(result)
+    True
+    >>> "HCP / floor ≤ 3: 4.50 (**not met**)" in report(result)
     True
     """
     args, seconds, labels = result["args"], result["seconds"], _labels(result)
@@ -419,6 +422,7 @@ def main(argv: list[str] | None = None) -> None:
     for peer, ours, ratio, same in _ratio_lines(result):
         print(f"{peer:<40} / {ours:<28}: {ratio:7.1f}x slower than hcp; identical sets: {same}")
     print(f"HCP / CCCP: {seconds['hcp_hcp'] / seconds['hcp_cccp']:.2f}")
+    print("targets: " + "; ".join(_targets(seconds)).replace("**", ""))
     for reason in result["skipped"].values():
         print(f"skipped: {reason}")
     if args.json:

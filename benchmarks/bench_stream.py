@@ -220,6 +220,40 @@ def _summary(result: dict) -> dict[str, Any]:
                         for method, m in result["methods"].items()}}
 
 
+#: Reads per float16 scan each method is to make (issue 13: SCP and CCCP once, HCP twice).
+READ_GOALS = {"SCP": 1, "CCCP": 1, "HCP": 2}
+
+
+def _targets(t: dict) -> list[str]:
+    """Each method's goals with its measured value and whether it is met (from ``_summary``).
+
+    Examples
+    --------
+    >>> line = _targets({"read": 2.0, "methods": {"HCP": {"seconds": 9.0, "rss": 400.0,
+    ...                                                   "reads": 2.0}}})[0]
+    >>> for part in line.split("; "):
+    ...     print(part)
+    HCP: calibration ≤ 4× one read: **not met** (4.5×)
+    reads per scan ≤ 2: met (2)
+    peak RSS ≤ 1 GiB: met (400 MiB)
+    """
+
+    def verdict(met: bool) -> str:
+        return "met" if met else "**not met**"
+
+    out = []
+    for method, m in t["methods"].items():
+        ratio = m["seconds"] / t["read"]
+        parts = [f"calibration ≤ 4× one read: {verdict(ratio <= 4)} ({ratio:.1f}×)"]
+        if method in READ_GOALS:
+            goal = READ_GOALS[method]
+            parts.append(f"reads per scan ≤ {goal}: {verdict(m['reads'] <= goal)} "
+                         f"({m['reads']:g})")
+        parts.append(f"peak RSS ≤ 1 GiB: {verdict(m['rss'] <= 1024)} ({m['rss']:.0f} MiB)")
+        out.append(f"{method}: " + "; ".join(parts))
+    return out
+
+
 _LABELS = {"SCP": "SCP `fit_stream` (LAC)", "CCCP": "CCCP `fit_stream` (LAC)",
            "HCP": "HCP `fit_stream` (KL, person + bicyclist)"}
 
@@ -263,12 +297,7 @@ def report(result: dict) -> str:
                         "peak RSS (MiB)"], rows),
         "",
     ]
-    for method, m in t["methods"].items():
-        rss_target = "met" if m["rss"] <= 1024 else "**not met**"
-        time_target = "met" if m["seconds"] <= 4 * t["read"] else "**not met**"
-        lines.append(f"* {method}: calibration ≤ 4× one read: {time_target} "
-                     f"({m['seconds'] / t['read']:.1f}×); peak RSS ≤ 1 GiB: {rss_target} "
-                     f"({m['rss']:.0f} MiB)")
+    lines.extend(f"* {line}" for line in _targets(t))
     if repeats > 1:
         lines.append("* every run (s): read " + ", ".join(
             f"{v:.1f}" for v in result["read_seconds"]) + "; " + "; ".join(
@@ -316,6 +345,8 @@ def main(argv: list[str] | None = None) -> None:
     for method, m in t["methods"].items():
         print(f"{method + ' fit_stream (exact)':<34}{m['seconds']:>10.1f}"
               f"{m['seconds'] / t['read']:>8.1f}{m['reads']:>12g}{m['rss']:>14.0f}")
+    for line in _targets(t):
+        print("target " + line.replace("**", ""))
     if result["agreement"]:
         check = result["agreement"]
         print(f"fit_stream vs fit on {check['scans']} scans: identical models "

@@ -155,6 +155,12 @@ def _concatenate(parts: list, tally_size: int):
     return scores, groups, tally
 
 
+#: Rows per block of the stages after the first, which validate nothing: a later stage
+#: usually scores a subset of each block (HCP's semantic level: the non-background rows), and
+#: larger blocks give it arrays long enough that numpy's per-call cost does not dominate.
+LATER_BLOCK_ROWS = 1 << 17
+
+
 def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray, name: str = "X") -> None:
     """Run an estimator's calibration stages on rows held in memory.
 
@@ -165,7 +171,7 @@ def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray, name: str 
         blocks = (
             validated_blocks(probabilities, name)
             if index == 0
-            else validated_blocks(probabilities, name, check=False)
+            else validated_blocks(probabilities, name, block_rows=LATER_BLOCK_ROWS, check=False)
         )
         parts, counts = [], np.zeros(stage.n_groups, dtype=np.int64)
         for rows, block in blocks:

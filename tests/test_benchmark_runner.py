@@ -107,6 +107,7 @@ def test_core_section(runner):
     assert "crepes 0.9.1 SCP (5,000-row slice) takes **2000.0×**" in text
     assert "HCP / CCCP ≤ 2: 2.50 (**not met**)" in text
     assert "SCP / floor ≤ 2: 1.25 (met)" in text
+    assert "HCP / floor ≤ 3: 6.25 (**not met**)" in text
 
 
 def test_core_section_names_skipped_peers(runner):
@@ -128,9 +129,10 @@ def test_stream_section(runner):
     assert "| SCP `fit_stream` (LAC) | 6.0 | 0.67 | **2.0×** | 1 | 310 |" in text
     assert "| HCP `fit_stream` (KL, person + bicyclist) | 25.0 | 0.16 | **8.3×** | 2 | 1500 |" \
         in text
-    assert "* SCP: calibration ≤ 4× one read: met (2.0×); peak RSS ≤ 1 GiB: met" in text
-    assert "* HCP: calibration ≤ 4× one read: **not met** (8.3×); peak RSS ≤ 1 GiB: " \
-        "**not met** (1500 MiB)" in text
+    assert "* SCP: calibration ≤ 4× one read: met (2.0×); reads per scan ≤ 1: met (1); " \
+        "peak RSS ≤ 1 GiB: met" in text
+    assert "* HCP: calibration ≤ 4× one read: **not met** (8.3×); reads per scan ≤ 2: met " \
+        "(2); peak RSS ≤ 1 GiB: **not met** (1500 MiB)" in text
     assert "on the first 3 scans (3,776,339 voxels): identical" in text
 
 

@@ -369,3 +369,16 @@ def test_kl_gate_decides_like_the_plain_scores_at_the_band_edges(dtype, backgrou
     for gate in gates:
         model.occupied_thresholds_[k - 1] = gate
         np.testing.assert_array_equal(model.predict_occupied(p), plain <= gate)
+
+
+def test_semantic_stage_blocks_do_not_change_the_fit(monkeypatch):
+    # The stages after the first score larger blocks than the validating one; any block size
+    # gives the same fit, bit for bit.
+    import hcp.calibration
+
+    p, y = make_rows(3000, 6, seed=12, rare=[4, 5], empty_share=0.7, dtype=np.float32)
+    model = HierarchicalConformalClassifier(alpha=0.2, rare_classes=[4, 5], occupied_alpha=0.1)
+    want = model.fit(p, y).to_json()
+    monkeypatch.setattr(hcp.calibration, "LATER_BLOCK_ROWS", 7)
+    assert HierarchicalConformalClassifier(alpha=0.2, rare_classes=[4, 5],
+                                           occupied_alpha=0.1).fit(p, y).to_json() == want
