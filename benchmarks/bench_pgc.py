@@ -94,17 +94,20 @@ def synthetic_frame(
 
 
 def interleaved_medians(
-    functions: dict[str, Callable[[], object]], repeats: int, sync: Callable[[], None]
+    functions: dict[str, Callable[[], object]], repeats: int, sync: Callable[[], None],
+    warm_up: bool = True,
 ) -> dict[str, float]:
     """Median wall and CPU (this thread) time of each function, as ``name`` / ``name_cpu``.
 
     Calls alternate between the functions so that changes in machine load hit all alike;
-    the CPU time is steadier than the wall time on a shared machine.
+    the CPU time is steadier than the wall time on a shared machine. ``warm_up=False`` skips
+    the untimed first call (for functions that earlier rows have already run).
     """
     wall: dict[str, list[float]] = {name: [] for name in functions}
     cpu: dict[str, list[float]] = {name: [] for name in functions}
-    for function in functions.values():  # warm-up
-        function()
+    if warm_up:
+        for function in functions.values():
+            function()
     sync()
     for _ in range(repeats):
         for name, function in functions.items():
@@ -305,7 +308,8 @@ def run(device: torch.device, quick: bool, repeats: int, threads: list[int]
             loaded = {}
             for count in threads:
                 with torch_threads(count):
-                    loaded[str(count)] = interleaved_medians({"pgc": pgc}, few, sync)
+                    loaded[str(count)] = interleaved_medians({"pgc": pgc}, few, sync,
+                                                             warm_up=False)
         measured["loaded"] = loaded
 
     frames = [synthetic_frame(height, width, intrinsics, seed) for seed in range(6)]
@@ -314,7 +318,7 @@ def run(device: torch.device, quick: bool, repeats: int, threads: list[int]
     with torch_threads(threads[0]):
         batch = interleaved_medians(
             {"batch": lambda: probabilistic_voxel_grid(batch_mean, batch_sigma, *arguments),
-             "single": pgc}, few, sync)
+             "single": pgc}, few, sync, warm_up=False)
     batch["frames"] = 6
     measured["batch"] = batch
 
@@ -413,9 +417,9 @@ def report(result: dict) -> str:
         f"{', halved: --quick' if args['quick'] else ''}) into a {grid} grid at "
         f"{result['voxel_size']} m, σ̂ 0.05–2 m: {int(first['crossings']):,} ray–voxel "
         f"crossings. Torch CPU threads: {threads[0]} (torch's default here) and 1; medians of "
-        f"{args['repeats']} interleaved repeats after a warm-up (3 for the loaded and batch "
-        f"rows). The floor is one `ndtr` over the crossings plus one `index_add_`; the erfc "
-        f"floor uses `erfc` instead of `ndtr`.",
+        f"{args['repeats']} interleaved repeats after a warm-up (the loaded and batch rows: "
+        f"at most 3, without a warm-up of their own). The floor is one `ndtr` over the "
+        f"crossings plus one `index_add_`; the erfc floor uses `erfc` instead of `ndtr`.",
         "",
         markdown_table(["device / clock", "PGC ms", "floor ms", "PGC / floor", "erfc floor ms",
                         "PGC / erfc floor", "binary ms", "PGC / binary"], table),
@@ -434,18 +438,28 @@ def report(result: dict) -> str:
         loaded = measured.get("loaded")
         if loaded and len(loaded) > 1:
             many, one = loaded[default]["pgc"], loaded["1"]["pgc"]
+            idle = measured["threads"]["1"]["pgc"]
             lines.append(
                 f"* {device}, one busy process beside it (loaded): PGC {1e3 * many:.1f} ms at "
                 f"{default} threads, {1e3 * one:.1f} ms at 1 thread: {default} threads / 1 "
-                f"thread **{many / one:.2f}×** (target ≤ 2: "
-                f"{'met' if many / one <= 2 else '**not met**'})")
+                f"thread **{many / one:.2f}×** (target ≤ 2: {_met(many / one <= 2)}); "
+                f"against one thread without it ({1e3 * idle:.1f} ms) "
+                f"{many / idle:.2f}× at {default} threads, {one / idle:.2f}× at 1 thread")
         batch = measured["batch"]
         per_frame = batch["batch"] / batch["frames"]
+        ratio = per_frame / batch["single"]
         lines.append(
             f"* {device}, a batch of {batch['frames']} frames: {1e3 * per_frame:.1f} ms per "
             f"frame against {1e3 * batch['single']:.1f} ms for one frame alone "
-            f"(**{per_frame / batch['single']:.2f}×**)")
+            f"(**{ratio:.2f}×**, target ≤ 1, no worse per frame: {_met(ratio <= 1)})"
+            + (f"; CPU time of the calling thread {1e3 * batch['batch_cpu'] / batch['frames']:.1f}"
+               f" ms against {1e3 * batch['single_cpu']:.1f} ms "
+               f"({batch['batch_cpu'] / batch['frames'] / batch['single_cpu']:.2f}×)"
+               if "batch_cpu" in batch else ""))
         c = measured["counts"]
+        batch_no_worse = (c["batch_operations_per_frame"] <= c["forward_operations"]
+                          and c["batch_synchronizations_per_frame"]
+                          <= c["forward_synchronizations"])
         lines.append(
             f"* {device}, one forward call: **{c['forward_operations']}** kernel-launching "
             f"operations (target ≤ 300: {_met(c['forward_operations'] <= 300)}) and "
@@ -455,7 +469,9 @@ def report(result: dict) -> str:
             f"{_met(c['backward_operations'] <= 600)}), "
             f"{c['backward_synchronizations']} synchronizations; a batch of 6: "
             f"{c['batch_operations_per_frame']:.1f} operations and "
-            f"{c['batch_synchronizations_per_frame']:.2f} synchronizations per frame"
+            f"{c['batch_synchronizations_per_frame']:.2f} synchronizations per frame "
+            f"(target: no more than one frame alone: "
+            f"{_met(batch_no_worse)})"
             + (f"; CUDA sync debug mode: {c['cuda_sync_debug_forward']} synchronizations"
                if "cuda_sync_debug_forward" in c else ""))
     lines.append(f"* voxels with M_p > 0: {int(first['nonzero']):,}, with M_p > 0.5: "

@@ -175,7 +175,11 @@ def test_pgc_section(runner):
             "count: met), PGC / binary 10.0×") in text
     assert "cpu, 1 thread, wall: PGC / floor **3.33×**, PGC / binary" in text
     assert "2 threads / 1 thread **1.50×** (target ≤ 2: met)" in text
-    assert "400.0 ms per frame against 420.0 ms for one frame alone (**0.95×**)" in text
+    assert "against one thread without it (500.0 ms) 1.80× at 2 threads" in text
+    assert ("400.0 ms per frame against 420.0 ms for one frame alone (**0.95×**, target ≤ 1, "
+            "no worse per frame: met)") in text
+    assert ("280.5 operations and 1.17 synchronizations per frame (target: no more than one "
+            "frame alone: met)") in text
     assert "**290** kernel-launching operations (target ≤ 300: met)" in text
     assert "**410** operations (target ≤ 600: met)" in text
     assert "no CUDA device in this run" in text
