@@ -100,12 +100,16 @@ class _ScanRows:
 
 
 def _labelled_with(labels: np.ndarray, classes: np.ndarray) -> np.ndarray:
-    """``np.isin(labels, classes)``; for 8- and 16-bit unsigned labels one lookup in a table
-    of every label value (np.isin sorts or compares once per class)."""
-    if labels.dtype in (np.uint8, np.uint16):
-        table = np.zeros(1 << (8 * labels.dtype.itemsize), dtype=bool)
-        table[classes[classes < table.shape[0]]] = True
-        return table[labels]
+    """``np.isin(labels, classes)``; classes that form one run ``lo..hi`` (HCP's non-background
+    classes 1..K-1) are two comparisons in the labels' own dtype (np.isin compares once per
+    class, a lookup table first widens every label to an index)."""
+    if (classes.size and np.issubdtype(labels.dtype, np.integer)
+            and np.array_equal(classes, np.arange(classes[0], classes[0] + classes.size))):
+        low, high = int(classes[0]), int(classes[-1])
+        info = np.iinfo(labels.dtype)
+        if info.min <= low and high <= info.max:
+            kind = labels.dtype.type
+            return (labels >= kind(low)) & (labels <= kind(high))
     return np.isin(labels, classes)
 
 

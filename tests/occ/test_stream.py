@@ -121,10 +121,14 @@ def test_fit_stream_scores_f_ordered_scan_rows_like_the_rows_in_memory(make_mode
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.int64])
-def test_label_lookup_equals_isin(dtype):
+@pytest.mark.parametrize("classes", [[0, 3, 17, 255, 299, 70000], [1, 2, 3, 4, 5], [0],
+                                     [250, 251, 252, 253, 254, 255, 256], [7, 8, 10], [],
+                                     [-3, -2, -1, 0]])
+def test_label_lookup_equals_isin(dtype, classes):
     from hcp.occ.stream import _labelled_with
 
     rng = np.random.default_rng(2)
     labels = rng.integers(0, 300 if dtype != np.uint8 else 256, size=(7, 5, 3)).astype(dtype)
-    classes = np.array([0, 3, 17, 255, 299, 70000])
+    labels.reshape(-1)[:3] = [0, 5, 255]
+    classes = np.array(classes, dtype=np.int64)
     np.testing.assert_array_equal(_labelled_with(labels, classes), np.isin(labels, classes))
