@@ -61,11 +61,11 @@ __all__ = [
 ]
 
 #: Pixels planned together: whole frames while they fit, else whole image rows of one frame.
-#: The per-pixel plan takes about 0.2 kB per pixel (float32), about 100 MB for the default.
+#: The plan keeps about 0.37 kB per pixel (float32), about 190 MB for the default.
 DEFAULT_RAY_CHUNK = 1 << 19
 
 #: Crossing slots (padding included) evaluated together; the traversal state takes about
-#: 40 bytes per slot in float32 (twice that in float64), about 170 MB for the default.
+#: 65 bytes per slot in float32 (twice that in float64), about 270 MB for the default.
 DEFAULT_CROSSING_CHUNK = 1 << 22
 
 #: Consecutive crossings of one (ray, axis) pair that share one gathered set of constants.
@@ -319,7 +319,10 @@ def _check_chunk(name: str, value: Any) -> int:
 
 # ----------------------------------------------------------------------------- plan
 def _pixel_lines(camera: _Camera, frames: slice, rows: slice) -> tuple[Tensor, Tensor]:
-    """Voxel-unit lines ``q(z) = a + z b`` of some image rows of some frames, ``(3, pixels)``."""
+    """Voxel-unit lines ``q(z) = a + z b`` of some image rows of some frames, ``(3, pixels)``.
+
+    For one frame ``a`` is ``(3, 1)``, the camera centre of every pixel.
+    """
     dtype, device = camera.origin.dtype, camera.origin.device
     n_frames = frames.stop - frames.start
     fx, fy, cx, cy = camera.intrinsics[frames, :, None].unbind(1)  # (F, 1) each
@@ -332,6 +335,8 @@ def _pixel_lines(camera: _Camera, frames: slice, rows: slice) -> tuple[Tensor, T
              + rotation[:, :, 1, None, None] * ray_y[:, :, None])
     slope += rotation[:, :, 2, None, None]  # (3, F, h, W)
     start = ((transform[:, :3, 3] - camera.origin) / camera.voxel_size).t()  # (3, F)
+    if n_frames == 1:
+        return start, slope.reshape(3, -1)  # start (3, 1): the same camera centre for all
     pixels = (rows.stop - rows.start) * camera.width
     start = start[:, :, None].expand(3, n_frames, pixels)
     return start.reshape(3, -1), slope.reshape(3, -1)
@@ -411,7 +416,7 @@ def _plan(
     # Placeholders keep unusable pixels' arithmetic finite; their window is emptied below.
     depth = mean.masked_fill(unusable, 1.0)
     spread = sigma.masked_fill(unusable, 1.0)
-    start, slope = _pixel_lines(camera, frames, rows)  # (3, R) each
+    start, slope = _pixel_lines(camera, frames, rows)  # (3, R) or (3, 1), and (3, R)
     n_rays = slope.shape[1]
 
     # Window: [d - k sigma, d + k sigma] ∩ {z >= 0} ∩ the grid box. A ray parallel to the
@@ -424,8 +429,8 @@ def _plan(
     source, own = table[:_OTHER], table[_OWN:]
     table[0] = slope
     inverse_slope = _inverse_slope(slope, out=own[_INV])
-    at_low = start.neg().mul_(inverse_slope)
-    at_high = (cells - start).mul_(inverse_slope)
+    at_low = torch.mul(start.neg(), inverse_slope)
+    at_high = torch.mul(cells - start, inverse_slope)
     enter = torch.minimum(at_low, at_high).amax(0)
     leave = torch.maximum(at_low, at_high, out=at_high).amin(0)
     del at_low, at_high
@@ -578,8 +583,10 @@ def _traverse(rays: _Rays, pieces: _Pieces, chunk: slice, scratch: int,
     rows = pieces.rows[chunk]
     n = rows.numel()
     dtype = rays.table.dtype
-    fields = work.take("fields", (_N_FIELDS, 1, n), dtype)
-    torch.index_select(rays.table, 1, rows, out=fields.view(_N_FIELDS, n))
+    # whether z_1 moves with d and sigma (the last row) matters for the gradient only
+    n_fields = _N_FIELDS if for_gradient else _END_FREE
+    fields = work.take("fields", (n_fields, 1, n), dtype)
+    torch.index_select(rays.table[:n_fields], 1, rows, out=fields.view(n_fields, n))
     other = fields[_O1:_OTHR].view(2, _OTHER, 1, n).transpose(0, 1)  # (6, 2, 1, n)
     other_b, low, high, other_a, other_inverse, other_direction = other.unbind(0)
     index_fields = work.take("index_fields", (_N_INDEX_FIELDS, 1, n), rays.index_table.dtype)
@@ -624,7 +631,11 @@ def _traverse(rays: _Rays, pieces: _Pieces, chunk: slice, scratch: int,
         torch.maximum(end, z, out=end)
     padding = torch.ge(j, fields[_N], out=work.take("padding", (_PIECE, n), torch.bool))
     index.masked_fill_(padding, scratch)
-    index_long = work.take("index_long", (_PIECE, n), long_dtype)
+    # j is not needed any more: its buffer takes the integer index when the sizes allow
+    if j.dtype.itemsize == long_dtype.itemsize:
+        index_long = j.view(long_dtype)
+    else:
+        index_long = work.take("index_long", (_PIECE, n), long_dtype)
     index_long.copy_(index)
     return _Segments(index_long, depths, padding, at_window_end, fields, rows)
 
@@ -846,10 +857,10 @@ def probabilistic_voxel_grid(
         Half-width ``k`` of the depth window in standard deviations.
     ray_chunk : int
         Pixels planned together: as many whole frames as fit, else whole image rows of one
-        frame (at least one row); about 0.2 kB per pixel in float32. Each pixel chunk reads
+        frame (at least one row); about 0.37 kB per pixel in float32. Each pixel chunk reads
         one number back to the host (a synchronization on a GPU).
     crossing_chunk : int
-        Ray-voxel crossings evaluated together; about 40 bytes per crossing in float32.
+        Ray-voxel crossing slots evaluated together; about 65 bytes per slot in float32.
 
     Returns
     -------
