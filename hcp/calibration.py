@@ -52,6 +52,9 @@ class CalibrationStage(ABC):
     tally_size: int = 0
     #: Rows with a group are few: collect their scores in the first streaming pass.
     collect_first: bool = False
+    #: :meth:`score_rows` scores every row, in order, and a row's group is its label (CCCP):
+    #: in memory the labels then serve as the groups as they are, without a copy.
+    groups_are_labels: bool = False
 
     @abstractmethod
     def score_rows(
@@ -115,7 +118,9 @@ def float16_codes(probabilities: np.ndarray, labels: np.ndarray) -> np.ndarray:
     [0.25, 0.5]
     """
     n, k = probabilities.shape
-    flat = np.ascontiguousarray(probabilities).reshape(-1)
+    if not probabilities.flags.c_contiguous:  # e.g. F-ordered rows of a voxel volume
+        return probabilities[np.arange(n), labels].view(np.uint16)
+    flat = probabilities.reshape(-1)
     return flat[np.arange(0, n * k, k, dtype=np.int64) + labels].view(np.uint16)
 
 
@@ -150,6 +155,12 @@ def _concatenate(parts: list, tally_size: int):
     return scores, groups, tally
 
 
+#: Rows per block of the stages after the first, which validate nothing: a later stage
+#: usually scores a subset of each block (HCP's semantic level: the non-background rows), and
+#: larger blocks give it arrays long enough that numpy's per-call cost does not dominate.
+LATER_BLOCK_ROWS = 1 << 17
+
+
 def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray, name: str = "X") -> None:
     """Run an estimator's calibration stages on rows held in memory.
 
@@ -160,11 +171,18 @@ def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray, name: str 
         blocks = (
             validated_blocks(probabilities, name)
             if index == 0
-            else validated_blocks(probabilities, name, check=False)
+            else validated_blocks(probabilities, name, block_rows=LATER_BLOCK_ROWS, check=False)
         )
-        parts = [stage.score_rows(block, labels[rows]) for rows, block in blocks]
+        parts, counts = [], np.zeros(stage.n_groups, dtype=np.int64)
+        for rows, block in blocks:
+            scores, groups, tally = stage.score_rows(block, labels[rows])
+            # Counted per block while its groups are in cache, not in a pass of their own.
+            counts += group_counts(groups, scores.shape[0], stage.n_groups)
+            parts.append((scores, None, tally) if stage.groups_are_labels else
+                         (scores, groups, tally))
         scores, groups, tally = _concatenate(parts, stage.tally_size)
-        counts = group_counts(groups, scores.shape[0], stage.n_groups)
+        if stage.groups_are_labels:
+            groups = labels
         ranks = stage.ranks(counts, tally)
         thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups, counts)
         stage.finish(thresholds, counts, tally)

@@ -101,9 +101,11 @@ def lac_scores(probabilities: Any, labels: Any = None) -> np.ndarray:
     probabilities = np.asarray(probabilities)
     labels = np.asarray(labels, dtype=np.int64)
     n, k = probabilities.shape
-    # Flat gather: ~25 % faster than P[arange(n), labels] on (n, 20) rows.
-    flat = np.ascontiguousarray(probabilities).reshape(-1)
-    picked = flat[np.arange(0, n * k, k, dtype=np.int64) + labels]
+    if probabilities.flags.c_contiguous:
+        # Flat gather: ~25 % faster than P[arange(n), labels] on (n, 20) rows.
+        picked = probabilities.reshape(-1)[np.arange(0, n * k, k, dtype=np.int64) + labels]
+    else:  # other layouts without a copy of the whole array
+        picked = probabilities[np.arange(n), labels]
     return 1.0 - picked.astype(np.float64)
 
 
@@ -327,7 +329,13 @@ def kl_scores(
     epsilon = check_real(epsilon, "epsilon", low=0, low_open=True)
     p = np.asarray(probabilities)
     background = np.flatnonzero(background_mask(p.shape[1], empty_class))
-    log_inverse_epsilon = -np.log(epsilon)
+    return _kl_scores(p, background, -np.log(epsilon))
+
+
+def _kl_scores(p: np.ndarray, background: np.ndarray,
+                        log_inverse_epsilon: float) -> np.ndarray:
+    """:func:`kl_scores` of a numpy array with the background columns and ``log(1/ε)``
+    already resolved (the estimators' hot path: no argument checks, the same arithmetic)."""
     out = np.empty(p.shape[0], dtype=np.float64)
     # Row blocks keep the float64 copy and the logs in cache (2-3x faster than whole-array
     # passes); every row's arithmetic is the same whatever the block size or layout.
