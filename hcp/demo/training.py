@@ -211,6 +211,10 @@ def train_weights(out_dir, config: TrainConfig | None = None, *, jobs: int = 2,
     config = TrainConfig() if config is None else config
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs: expected a positive integer, got {jobs!r}")
+    # The code that trains is the code of this moment: read the commit (and whether the tree
+    # has uncommitted changes) before anything is written, train.log included, so weights
+    # trained into a folder of the checkout itself (hcp/demo/weights) are not called "dirty".
+    source = git_commit()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tasks = sorted(((seed, name) for seed in config.seeds for name, _, _ in VARIANTS),
@@ -221,21 +225,18 @@ def train_weights(out_dir, config: TrainConfig | None = None, *, jobs: int = 2,
     try:
         torch.set_num_threads(1)
         torch.use_deterministic_algorithms(True)
-        return _train(out, config, tasks, jobs, log, command)
+        return _train(out, config, tasks, jobs, log, command, source)
     finally:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
         log.close()
 
 
-def _train(out: Path, config: TrainConfig, tasks, jobs: int, log: _Log, command) -> dict:
+def _train(out: Path, config: TrainConfig, tasks, jobs: int, log: _Log, command,
+           source: dict) -> dict:
     import multiprocessing
 
     started = time.perf_counter()
-    # The code that trains is the code of this moment: read the commit (and whether the tree
-    # has uncommitted changes) before anything is written, so weights trained into a folder
-    # of the checkout itself (hcp/demo/weights) do not make the record say "dirty".
-    source = git_commit()
     log.line(f"training {len(tasks)} networks ({len(config.seeds)} seeds x {len(VARIANTS)} "
              f"variants), {config.steps} steps each, {jobs} process(es); settings "
              f"{json.dumps(config.as_dict())}")

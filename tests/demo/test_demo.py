@@ -191,7 +191,8 @@ def test_training_writes_loadable_weights_independent_of_jobs(tmp_path, monkeypa
     # The commit and its dirtiness are read before any file is written, so training into a
     # folder of the checkout does not mark the record dirty.
     monkeypatch.setattr(training, "git_commit", lambda: {
-        "commit": "abc", "dirty": any((tmp_path / "one").glob("*.pt"))})
+        "commit": "abc", "dirty": (tmp_path / "one").exists()
+        and any((tmp_path / "one").iterdir())})
     config = _tiny_training()
     one = train_weights(tmp_path / "one", config, jobs=1, progress=False, command="test")
     two = train_weights(tmp_path / "two", config, jobs=2, progress=False, command="test")
