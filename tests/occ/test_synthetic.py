@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from occ._synthetic_reference import add_facing_surfaces
 
 from hcp.occ.synthetic import (
     CLASS_NAMES,
@@ -267,19 +268,7 @@ def test_visible_voxels_equal_union_of_reference_traversals():
     assert np.array_equal(seen, expected)
     # With surfaces: add occupied voxels whose camera-facing face touches a seen free voxel.
     with_surfaces = visible_voxels(scene, cam, rays_per_voxel=1e-6)
-    eye = cam.cam_to_grid[:3, 3]
-    for idx in zip(*np.nonzero(scene.labels), strict=True):
-        for axis in range(3):
-            for direction in (-1, 1):
-                nb = list(idx)
-                nb[axis] += direction
-                if not 0 <= nb[axis] < scene.grid_shape[axis]:
-                    continue
-                nb = tuple(nb)
-                face = scene.origin[axis] + (idx[axis] + (direction > 0)) * scene.voxel_size
-                faces_camera = (eye[axis] - face) * direction > 0
-                if scene.labels[nb] == 0 and expected[nb] and faces_camera:
-                    expected[idx] = True
+    expected = add_facing_surfaces(scene, cam.cam_to_grid[:3, 3], expected)
     assert np.array_equal(with_surfaces, expected)
     assert with_surfaces.sum() > seen.sum()
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from occ._synthetic_reference import add_facing_surfaces
 
 from hcp.occ.synthetic import (
     GROUND_TOP,
@@ -60,23 +61,6 @@ def first_hit(scene: Scene, eye: np.ndarray, direction: np.ndarray):
         if scene.labels[idx] != 0:
             return float(t0), idx
     return np.inf, None
-
-
-def add_facing_surfaces(scene: Scene, eye: np.ndarray, seen: np.ndarray) -> np.ndarray:
-    """Occupied voxels with a face towards eye that borders a seen free voxel, one by one."""
-    out = seen.copy()
-    for idx in zip(*np.nonzero(scene.labels), strict=True):
-        for axis in range(3):
-            for direction in (-1, 1):
-                nb = list(idx)
-                nb[axis] += direction
-                if not 0 <= nb[axis] < scene.grid_shape[axis]:
-                    continue
-                nb = tuple(nb)
-                face = scene.origin[axis] + (idx[axis] + (direction > 0)) * scene.voxel_size
-                if scene.labels[nb] == 0 and seen[nb] and (eye[axis] - face) * direction > 0:
-                    out[idx] = True
-    return out
 
 
 def reference_lidar_observed(scene: Scene, lidar: DriveLidar, poses: np.ndarray) -> np.ndarray:
