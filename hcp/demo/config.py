@@ -18,6 +18,7 @@ __all__ = [
     "default_config",
     "quick_config",
     "VARIANTS",
+    "CLASS_WEIGHTINGS",
     "RARE_CLASSES",
     "RANGES",
 ]
@@ -30,6 +31,10 @@ VARIANTS: tuple[tuple[str, bool, bool], ...] = (
     ("pss", False, True),
     ("depth-up", True, True),
 )
+
+# Class-weighting rules of the occupancy networks' cross-entropy (TrainConfig.class_weighting;
+# hcp.demo.network.class_weights implements them).
+CLASS_WEIGHTINGS: tuple[str, ...] = ("inverse-sqrt", "inverse-log")
 
 # Person and bicyclist, the paper's safety-critical rare classes (SemanticKITTI learning map).
 RARE_CLASSES: tuple[int, ...] = (6, 7)
@@ -124,8 +129,8 @@ class TrainConfig:
         if self.crop_size < 4 or self.crop_size % 4 or self.crop_size > min(self.grid_shape[:2]):
             raise ValueError(f"crop_size: expected a multiple of 4 that fits the grid "
                              f"{self.grid_shape[:2]}, got {self.crop_size}")
-        if self.class_weighting not in ("inverse-sqrt", "inverse-log"):
-            raise ValueError(f"class_weighting: expected 'inverse-sqrt' or 'inverse-log', got "
+        if self.class_weighting not in CLASS_WEIGHTINGS:
+            raise ValueError(f"class_weighting: expected one of {list(CLASS_WEIGHTINGS)}, got "
                              f"{self.class_weighting!r}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"weight_decay: expected a number >= 0, got {self.weight_decay!r}")

@@ -16,11 +16,11 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional
 
+from hcp.demo.config import CLASS_WEIGHTINGS
 from hcp.demo.data import DEPTH_SCALE, FrameSet, VoxelProjection
 from hcp.depth_up import DepthFeatureEncoder, fuse_depth_features
 
-__all__ = ["OccupancyNetwork", "class_weights", "CLASS_WEIGHTINGS", "train_occupancy",
-           "predict_probabilities"]
+__all__ = ["OccupancyNetwork", "class_weights", "train_occupancy", "predict_probabilities"]
 
 
 class _ImageEncoder(nn.Module):
@@ -166,9 +166,6 @@ class OccupancyNetwork(nn.Module):
         position = position.expand(batch, -1, -1, -1, -1)
         return self.head(torch.cat([grid[:, None], sampled, position], 1))
 
-
-#: Class-weighting rules of the cross-entropy (``TrainConfig.class_weighting``).
-CLASS_WEIGHTINGS: tuple[str, ...] = ("inverse-sqrt", "inverse-log")
 
 #: Largest weight of the "inverse-sqrt" rule (classes absent from the labels get it too).
 MAX_CLASS_WEIGHT = 50.0
