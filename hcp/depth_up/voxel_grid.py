@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from hcp.depth_up import _fused
 from hcp.depth_up._checks import (
     check_cam_to_grid,
     check_depth_maps,
@@ -53,6 +54,7 @@ from hcp.depth_up._checks import (
 )
 
 __all__ = [
+    "BACKENDS",
     "RayVoxelCrossings",
     "binary_voxel_grid",
     "probabilistic_voxel_grid",
@@ -70,6 +72,11 @@ DEFAULT_CROSSING_CHUNK = 1 << 22
 
 #: Consecutive crossings of one (ray, axis) pair that share one gathered set of constants.
 _PIECE = 4
+
+#: How :func:`probabilistic_voxel_grid` traverses the rays: ``"auto"`` (the fused CPU kernel
+#: where it can be used, else torch operations), ``"eager"`` (torch operations only) or
+#: ``"fused"`` (the fused CPU kernel, an error where it cannot be used).
+BACKENDS = ("auto", "eager", "fused")
 
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
@@ -309,6 +316,30 @@ def _camera(
         width=width,
     )
     return camera, pending
+
+
+def _fused_kernel(backend: Any, maps: Tensor, grid_cells: int) -> _fused.Kernel | None:
+    """The fused kernel ``backend`` asks for on these maps, or None for the eager path."""
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {', '.join(map(repr, BACKENDS))}, "
+                         f"got {backend!r}")
+    if backend == "eager":
+        return None
+    index_dtype = _index_dtype(maps.dtype, grid_cells)
+    usable = maps.device.type == "cpu"
+    kernel = _fused.load() if usable else None
+    if kernel is not None and kernel.supports(maps.dtype, index_dtype,
+                                              _long_index_dtype(grid_cells)):
+        return kernel
+    if backend == "fused":
+        why = (f"the maps are on {maps.device.type}, the fused kernel runs on the CPU only"
+               if not usable else
+               "the kernel could not be built (no C compiler, or the cache directory "
+               f"{_fused.cache_dir()} is not writable)" if kernel is None else
+               f"{maps.dtype} maps with a grid of {grid_cells} cells are not supported")
+        raise RuntimeError(f"backend='fused': {why}; backend='auto' falls back to the eager "
+                           "path")
+    return None
 
 
 def _check_chunk(name: str, value: Any) -> int:
@@ -655,6 +686,7 @@ class _Settings:
     ray_chunk: int
     crossing_chunk: int
     batch: int
+    kernel: _fused.Kernel | None = None  # the fused kernel of the forward pass, or None
 
     @property
     def n_cells(self) -> int:
@@ -719,18 +751,40 @@ def _deposit(settings: _Settings, mean: Tensor, sigma: Tensor) -> Tensor:
     long_dtype = _long_index_dtype(settings.n_cells)
     scratch = settings.n_cells - 1
     work = _Workspace(mean.device, mean.dtype)
+    kernel = settings.kernel
     for rays, pieces, n_pieces in _plans(settings, mean, sigma):
         mass = _twice_mass(rays.first_start, rays.first_end, rays.erfc_scale, rays.erfc_offset)
         grid.index_add_(0, rays.first_index.to(long_dtype), mass, alpha=0.5)
         for chunk in _chunks(n_pieces, settings.crossing_chunk):
-            index, depths, _, _, fields, _ = _traverse(rays, pieces, chunk, scratch,
-                                                       long_dtype, work)
-            # 2 Φ(t_end) - 2 Φ(t_start), in place: the depths are not needed afterwards
-            start_cdf, end_cdf = torch.addcmul(fields[_OFFSET], depths, fields[_SCALE],
-                                               out=depths).erfc_()
+            if kernel is None:
+                index, depths, _, _, fields, _ = _traverse(rays, pieces, chunk, scratch,
+                                                           long_dtype, work)
+                # the erfc arguments, in place: the depths are not needed afterwards
+                arguments = torch.addcmul(fields[_OFFSET], depths, fields[_SCALE], out=depths)
+            else:
+                index, arguments = _traverse_fused(kernel, rays, pieces, chunk, scratch, work)
+            # 2 Φ(t_end) - 2 Φ(t_start)
+            start_cdf, end_cdf = arguments.erfc_()
             mass = end_cdf.sub_(start_cdf).clamp_min_(0)
             grid.index_add_(0, index.view(-1), mass.view(-1), alpha=0.5)
     return grid
+
+
+def _traverse_fused(kernel: _fused.Kernel, rays: _Rays, pieces: _Pieces, chunk: slice,
+                    scratch: int, work: _Workspace) -> tuple[Tensor, Tensor]:
+    """What :func:`_traverse` and the erfc arguments give, in one pass of the fused kernel.
+
+    Returns the flat voxel index ``(_PIECE, n)`` (int32) and the erfc arguments
+    ``offset + z * scale`` of each segment's start and end ``(2, _PIECE, n)``, bit for bit
+    those of the eager path.
+    """
+    rows = pieces.rows[chunk]
+    n = rows.numel()
+    index = work.take("index_long", (_PIECE, n), torch.int32)
+    arguments = work.take("depths", (2, _PIECE, n), rays.table.dtype)
+    kernel.traverse(rays.table, rays.index_table, rays.first_slot, rows, chunk.start, scratch,
+                    index, arguments)
+    return index, arguments
 
 
 def _mass_partials(
@@ -828,6 +882,7 @@ def probabilistic_voxel_grid(
     truncate: float = 4.0,
     ray_chunk: int = DEFAULT_RAY_CHUNK,
     crossing_chunk: int = DEFAULT_CROSSING_CHUNK,
+    backend: str = "auto",
 ) -> Tensor:
     """Probabilistic voxel grid ``M_p`` of Eq. 1 from a depth mean and standard deviation map.
 
@@ -861,6 +916,15 @@ def probabilistic_voxel_grid(
         one number back to the host (a synchronization on a GPU).
     crossing_chunk : int
         Ray-voxel crossing slots evaluated together; about 65 bytes per slot in float32.
+    backend : {"auto", "eager", "fused"}
+        How the rays are traversed. ``"fused"``: one pass of a small C kernel per slice of
+        crossings instead of about 30 torch operations (CPU maps only; float32 maps, or
+        float64 maps, with grids below 2**31 cells), about twice as fast on a CPU and giving
+        the same grid bit for bit. It is compiled with the system C compiler (``$CC``, else
+        ``cc``) on first use, about a second, and cached in ``$HCP_CACHE_DIR`` (default
+        ``~/.cache/hcp``); a ``RuntimeError`` where it cannot be used. ``"eager"``: torch
+        operations only (any device). ``"auto"``: ``"fused"`` where it can be used, else
+        ``"eager"``, without an error. The backward pass is always eager.
 
     Returns
     -------
@@ -889,7 +953,8 @@ def probabilistic_voxel_grid(
     camera, pending = _camera(mean_maps, intrinsics, cam_to_grid, origin, voxel_size,
                               grid_shape)
     batch = mean_maps.shape[0]
-    settings = _Settings(camera, pending, k, rays, crossings, batch)
+    kernel = _fused_kernel(backend, mean_maps, batch * camera.n_cells + 1)
+    settings = _Settings(camera, pending, k, rays, crossings, batch, kernel)
     flat_mean = mean_maps.reshape(-1).contiguous()
     flat_sigma = sigma_maps.reshape(-1).contiguous()
     n_cells = batch * camera.n_cells

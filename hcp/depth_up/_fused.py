@@ -1,0 +1,247 @@
+"""A fused CPU kernel for PGC's traversal, written in C and built on first use.
+
+The eager traversal (:func:`hcp.depth_up.voxel_grid._traverse`) makes about 30 passes of
+torch operations over its crossing slots; this kernel makes one: for each piece it reads the
+row's constants once and writes, for the piece's ``_PIECE`` slots, the flat voxel index and the
+two ``erfc`` arguments ``u = offset + z * scale`` of the segment's start and end. The erfc, the
+difference and the ``index_add_`` stay torch operations, so the grid comes out of the same
+float operations in the same order as the eager path: bit for bit the same grid (the C code
+is compiled with ``-ffp-contract=off``, so no multiply-add is fused, and IEEE arithmetic with
+round-to-nearest is what both paths do).
+
+The library is compiled with the system C compiler (``$CC``, else ``cc``) the first time it is
+needed, into a cache directory (``$HCP_CACHE_DIR``, else ``$XDG_CACHE_HOME/hcp``, else
+``~/.cache/hcp``), under a name that hashes the source, the compiler and the flags; later
+processes load it from there (a compile takes about a second). Without a compiler, where the
+cache cannot be written, or where anything else fails, :func:`load` returns None and PGC takes
+the eager path; nothing is raised. torch's thread setting is read, never changed: the kernel
+runs on ``torch.get_num_threads()`` Python threads (ctypes releases the GIL), each on its own
+contiguous range of pieces.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+# Field numbers are those of hcp.depth_up.voxel_grid (_A .. _OFFSET, _BASE .. _OSTRIDE); the
+# test of this module checks the two stay in step.
+_SOURCE = r"""
+#include <stdint.h>
+#include <math.h>
+
+#define HCP_BLOCK 128
+
+/* One slot's arithmetic, operation for operation as the eager traversal does it (see
+   _traverse in voxel_grid.py): every expression is one rounded IEEE operation, an fma where
+   torch's addcmul is one, in the same order, so the results are bit-identical. Each block of
+   pieces first copies its rows' constants into local arrays, so that the arithmetic runs as
+   plain loops over contiguous arrays, which the compiler vectorizes. */
+#define HCP_PGC_TRAVERSE(NAME, V, I, FMA, FMAI, RINT)                                      \
+void NAME(const V *table, int64_t stride, const I *index_table, const int64_t *first_slot,  \
+          const int32_t *rows, int64_t n, int64_t piece, int64_t first_piece, int64_t lo,    \
+          int64_t hi, I scratch, int32_t *restrict index_out, V *restrict u_out)            \
+{                                                                                           \
+    V f[23][HCP_BLOCK], first_j[HCP_BLOCK];                                                 \
+    I g[4][HCP_BLOCK];                                                                      \
+    for (int64_t block = lo; block < hi; block += HCP_BLOCK) {                              \
+        const int64_t m = hi - block < HCP_BLOCK ? hi - block : HCP_BLOCK;                  \
+        for (int64_t q = 0; q < m; ++q) {                                                   \
+            const int64_t r = rows[block + q];                                              \
+            for (int k = 0; k < 23; ++k) f[k][q] = table[k * stride + r];                   \
+            for (int k = 0; k < 4; ++k) g[k][q] = index_table[k * stride + r];              \
+            first_j[q] = (V)((first_piece + block + q) * piece - first_slot[r]);            \
+        }                                                                                   \
+        for (int64_t c = 0; c < piece; ++c) {                                               \
+            int32_t *restrict index_row = index_out + c * n + block;                        \
+            V *restrict start_row = u_out + c * n + block;                                  \
+            V *restrict end_row = u_out + (piece + c) * n + block;                          \
+            for (int64_t q = 0; q < m; ++q) {                                               \
+                const V j = first_j[q] + (V)c;                                              \
+                const V z = (FMA(f[2][q], j, f[3][q]) - f[0][q]) * f[1][q];                 \
+                V end = z + f[4][q];                                                        \
+                I index = FMAI(g[1][q], (I)j, g[0][q]);                                     \
+                V plane0 = RINT(FMA(f[6][q], z, f[9][q]));                                  \
+                V plane1 = RINT(FMA(f[12][q], z, f[15][q]));                                \
+                const V depth0 = (plane0 - f[9][q]) * f[10][q];                             \
+                const V depth1 = (plane1 - f[15][q]) * f[16][q];                            \
+                const V crossed0 = z - depth0 > f[18][q] ? (V)1 : (V)0;                     \
+                const V crossed1 = z - depth1 > f[19][q] ? (V)1 : (V)0;                     \
+                plane0 = FMA(f[11][q], crossed0, plane0);                                   \
+                plane1 = FMA(f[17][q], crossed1, plane1);                                   \
+                plane0 = plane0 > f[7][q] ? plane0 : f[7][q];                               \
+                plane0 = plane0 < f[8][q] ? plane0 : f[8][q];                               \
+                plane1 = plane1 > f[13][q] ? plane1 : f[13][q];                             \
+                plane1 = plane1 < f[14][q] ? plane1 : f[14][q];                             \
+                index = FMAI((I)plane0, g[2][q], index);                                    \
+                index = FMAI((I)plane1, g[3][q], index);                                    \
+                const V next0 = (plane0 - f[9][q]) * f[10][q];                              \
+                const V next1 = (plane1 - f[15][q]) * f[16][q];                             \
+                end = end < next0 ? end : next0;                                            \
+                end = end < next1 ? end : next1;                                            \
+                end = end < f[20][q] ? end : f[20][q];                                      \
+                index = j >= f[5][q] ? scratch : index;                                     \
+                index_row[q] = (int32_t)index;                                              \
+                start_row[q] = FMA(z, f[21][q], f[22][q]);                                  \
+                end_row[q] = FMA(end, f[21][q], f[22][q]);                                  \
+            }                                                                               \
+        }                                                                                   \
+    }                                                                                       \
+}
+
+HCP_PGC_TRAVERSE(hcp_pgc_traverse_f32_f32, float, float, fmaf, fmaf, rintf)
+HCP_PGC_TRAVERSE(hcp_pgc_traverse_f32_f64, float, double, fmaf, fma, rintf)
+HCP_PGC_TRAVERSE(hcp_pgc_traverse_f64_f64, double, double, fma, fma, rint)
+
+int hcp_pgc_version(void) { return 3; }
+"""
+
+_FLAGS = ("-O3", "-shared", "-fPIC", "-ffp-contract=off", "-fno-fast-math")
+
+
+def _flags() -> tuple[str, ...]:
+    """The compile flags: hardware fma where torch itself runs AVX2 code (else libm's fma)."""
+    if platform.machine().lower() in ("x86_64", "amd64") and (
+            torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")):
+        return (*_FLAGS, "-mavx2", "-mfma")
+    return _FLAGS
+_KINDS = {
+    (torch.float32, torch.float32): "hcp_pgc_traverse_f32_f32",
+    (torch.float32, torch.float64): "hcp_pgc_traverse_f32_f64",
+    (torch.float64, torch.float64): "hcp_pgc_traverse_f64_f64",
+}
+_C_TYPES = {torch.float32: ctypes.c_float, torch.float64: ctypes.c_double}
+
+#: Pieces below which a slice is not split across threads (thread start-up costs more).
+_MIN_PIECES_PER_THREAD = 1 << 14
+
+_lock = threading.Lock()
+_loaded: dict[str, Kernel | None] = {}
+
+
+def cache_dir() -> Path:
+    """Where the compiled library is kept (see the module docstring)."""
+    explicit = os.environ.get("HCP_CACHE_DIR")
+    if explicit:
+        return Path(explicit)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "hcp"
+
+
+def _compiler() -> str | None:
+    name = os.environ.get("CC") or "cc"
+    return shutil.which(name)
+
+
+def _build(compiler: str, flags: tuple[str, ...], target: Path) -> None:
+    """Compile the source into ``target`` (written under a temporary name, then renamed)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as work:
+        source = Path(work) / "pgc_kernel.c"
+        source.write_text(_SOURCE)
+        output = Path(work) / target.name
+        subprocess.run([compiler, *flags, str(source), "-o", str(output), "-lm"],
+                       check=True, capture_output=True, timeout=120)
+        os.replace(output, target)
+
+
+class Kernel:
+    """The loaded library: :meth:`traverse` fills a slice's voxel indices and erfc arguments."""
+
+    def __init__(self, library: ctypes.CDLL) -> None:
+        self._functions = {}
+        for key, name in _KINDS.items():
+            function = getattr(library, name)
+            value, index = (_C_TYPES[dtype] for dtype in key)
+            function.restype = None
+            function.argtypes = [
+                ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
+                ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
+                ctypes.c_int64, index, ctypes.c_void_p, ctypes.c_void_p,
+            ]
+            self._functions[key] = function
+            del value
+
+    def supports(self, dtype: torch.dtype, index_dtype: torch.dtype,
+                 long_dtype: torch.dtype) -> bool:
+        return (dtype, index_dtype) in self._functions and long_dtype == torch.int32
+
+    def traverse(self, table: Tensor, index_table: Tensor, first_slot: Tensor, rows: Tensor,
+                 first_piece: int, scratch: int, index_out: Tensor, u_out: Tensor) -> None:
+        """Fill ``index_out`` ``(P, n)`` and ``u_out`` ``(2, P, n)`` for the pieces ``rows``.
+
+        ``P`` is the piece length, ``first_piece`` the number of the first of these pieces in
+        the plan (a slot's ``j`` is ``P`` times its piece number plus its column, minus its
+        row's ``first_slot``).
+
+        All tensors are contiguous CPU tensors: ``table`` ``(≥ 23, M)`` and ``index_table``
+        ``(4, M)`` of the plan, ``first_slot`` ``(M,)`` int64, ``rows`` ``(n,)`` int32.
+        """
+        function = self._functions[(table.dtype, index_table.dtype)]
+        n = rows.numel()
+        stride = table.stride(0)
+        if not (table.stride(1) == 1 and index_table.stride() == (stride, 1)
+                and table.shape[0] >= 23 and index_table.shape[0] == 4
+                and first_slot.dtype == torch.int64 and first_slot.is_contiguous()
+                and rows.dtype == torch.int32 and rows.is_contiguous()
+                and index_out.dim() == 2 and index_out.shape[1] == n
+                and index_out.dtype == torch.int32
+                and u_out.shape == (2, *index_out.shape) and u_out.dtype == table.dtype
+                and index_out.is_contiguous() and u_out.is_contiguous()):
+            raise ValueError("fused PGC kernel: unexpected tensor layout")
+        pointers = (table.data_ptr(), stride, index_table.data_ptr(), first_slot.data_ptr(),
+                    rows.data_ptr(), n, index_out.shape[0], first_piece)
+        tail = (scratch, index_out.data_ptr(), u_out.data_ptr())
+        workers = max(1, min(torch.get_num_threads(), n // _MIN_PIECES_PER_THREAD))
+        if workers == 1:
+            function(*pointers, 0, n, *tail)
+            return
+        bounds = [n * k // workers for k in range(workers + 1)]
+        threads = [threading.Thread(target=function,
+                                    args=(*pointers, bounds[k], bounds[k + 1], *tail))
+                   for k in range(1, workers)]
+        for thread in threads:
+            thread.start()
+        try:
+            function(*pointers, bounds[0], bounds[1], *tail)
+        finally:
+            for thread in threads:
+                thread.join()
+
+
+def load() -> Kernel | None:
+    """The compiled kernel, building it on first use; None where that is not possible."""
+    compiler = _compiler()
+    if compiler is None:
+        return None
+    with _lock:
+        if compiler in _loaded:
+            return _loaded[compiler]
+        kernel = None
+        try:
+            version = subprocess.run([compiler, "--version"], capture_output=True, text=True,
+                                     timeout=30).stdout
+            flags = _flags()
+            key = hashlib.sha256("\0".join([_SOURCE, compiler, version, *flags,
+                                            sys.platform]).encode()).hexdigest()[:16]
+            target = cache_dir() / f"pgc_kernel_{key}.so"
+            if not target.exists():
+                _build(compiler, flags, target)
+            library = ctypes.CDLL(str(target))
+            if library.hcp_pgc_version() == 3:
+                kernel = Kernel(library)
+        except (OSError, subprocess.SubprocessError, AttributeError, ValueError):
+            kernel = None
+        _loaded[compiler] = kernel
+        return kernel
