@@ -49,7 +49,8 @@ _SOURCE = r"""
    pieces first copies its rows' constants into local arrays, so that the arithmetic runs as
    plain loops over contiguous arrays, which the compiler vectorizes. */
 #define HCP_PGC_TRAVERSE(NAME, V, I, FMA, FMAI, RINT)                                      \
-void NAME(const V *table, int64_t stride, const I *index_table, const int64_t *first_slot,  \
+void NAME(const V *source, const V *table, int64_t stride, int64_t n_rays,                  \
+          const I *index_table, const I *constants, const int64_t *first_slot,              \
           const int32_t *rows, int64_t n, int64_t piece, int64_t first_piece, int64_t lo,    \
           int64_t hi, I scratch, int32_t *restrict index_out, V *restrict u_out)            \
 {                                                                                           \
@@ -59,8 +60,20 @@ void NAME(const V *table, int64_t stride, const I *index_table, const int64_t *f
         const int64_t m = hi - block < HCP_BLOCK ? hi - block : HCP_BLOCK;                  \
         for (int64_t q = 0; q < m; ++q) {                                                   \
             const int64_t r = rows[block + q];                                              \
-            for (int k = 0; k < 23; ++k) f[k][q] = table[k * stride + r];                   \
-            for (int k = 0; k < 4; ++k) g[k][q] = index_table[k * stride + r];              \
+            const int64_t axis = (r >= n_rays) + (r >= 2 * n_rays);                         \
+            const int64_t ray = r - axis * n_rays;                                          \
+            const int64_t first = (axis == 2 ? 0 : axis + 1) * n_rays + ray;                \
+            const int64_t second = (axis == 0 ? 2 : axis - 1) * n_rays + ray;               \
+            for (int k = 0; k < 6; ++k) f[k][q] = table[k * stride + r];                    \
+            for (int k = 0; k < 6; ++k) f[6 + k][q] = source[k * stride + first];           \
+            for (int k = 0; k < 6; ++k) f[12 + k][q] = source[k * stride + second];         \
+            f[18][q] = (V)constants[axis];                                                  \
+            f[19][q] = (V)constants[3 + axis];                                              \
+            for (int k = 20; k < 23; ++k) f[k][q] = table[k * stride + ray];                \
+            g[0][q] = index_table[r];                                                       \
+            g[1][q] = index_table[stride + r];                                              \
+            g[2][q] = constants[6 + axis];                                                  \
+            g[3][q] = constants[9 + axis];                                                  \
             first_j[q] = (V)((first_piece + block + q) * piece - first_slot[r]);            \
         }                                                                                   \
         for (int64_t c = 0; c < piece; ++c) {                                               \
@@ -104,7 +117,7 @@ HCP_PGC_TRAVERSE(hcp_pgc_traverse_f32_f32, float, float, fmaf, fmaf, rintf)
 HCP_PGC_TRAVERSE(hcp_pgc_traverse_f32_f64, float, double, fmaf, fma, rintf)
 HCP_PGC_TRAVERSE(hcp_pgc_traverse_f64_f64, double, double, fma, fma, rint)
 
-int hcp_pgc_version(void) { return 3; }
+int hcp_pgc_version(void) { return 4; }
 """
 
 _FLAGS = ("-O3", "-shared", "-fPIC", "-ffp-contract=off", "-fno-fast-math")
@@ -166,9 +179,10 @@ class Kernel:
             value, index = (_C_TYPES[dtype] for dtype in key)
             function.restype = None
             function.argtypes = [
-                ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
-                ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
-                ctypes.c_int64, index, ctypes.c_void_p, ctypes.c_void_p,
+                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64,
+                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
+                index, ctypes.c_void_p, ctypes.c_void_p,
             ]
             self._functions[key] = function
             del value
@@ -177,22 +191,27 @@ class Kernel:
                  long_dtype: torch.dtype) -> bool:
         return (dtype, index_dtype) in self._functions and long_dtype == torch.int32
 
-    def traverse(self, table: Tensor, index_table: Tensor, first_slot: Tensor, rows: Tensor,
-                 first_piece: int, scratch: int, index_out: Tensor, u_out: Tensor) -> None:
+    def traverse(self, source: Tensor, table: Tensor, n_rays: int, index_table: Tensor,
+                 constants: Tensor, first_slot: Tensor, rows: Tensor, first_piece: int,
+                 scratch: int, index_out: Tensor, u_out: Tensor) -> None:
         """Fill ``index_out`` ``(P, n)`` and ``u_out`` ``(2, P, n)`` for the pieces ``rows``.
 
-        ``P`` is the piece length, ``first_piece`` the number of the first of these pieces in
-        the plan (a slot's ``j`` is ``P`` times its piece number plus its column, minus its
-        row's ``first_slot``).
-
-        All tensors are contiguous CPU tensors: ``table`` ``(≥ 23, M)`` and ``index_table``
-        ``(4, M)`` of the plan, ``first_slot`` ``(M,)`` int64, ``rows`` ``(n,)`` int32.
+        The tensors are those of a plan of ``n_rays`` rays (``3 n_rays`` rows, axis-major):
+        ``source`` ``(6, 3R)`` and ``table`` ``(≥ 23, 3R)`` in the value dtype,
+        ``index_table`` ``(≥ 2, 3R)`` and ``constants`` ``(2, 2, 3)`` (tie thresholds and
+        other-axis strides) in the index dtype, ``first_slot`` ``(3R,)`` int64, ``rows``
+        ``(n,)`` int32, all contiguous in their last dimension and on the CPU. ``P`` is the
+        piece length, ``first_piece`` the number of the first of these pieces in the plan.
         """
         function = self._functions[(table.dtype, index_table.dtype)]
         n = rows.numel()
         stride = table.stride(0)
-        if not (table.stride(1) == 1 and index_table.stride() == (stride, 1)
-                and table.shape[0] >= 23 and index_table.shape[0] == 4
+        if not (table.stride(1) == 1 and source.stride() == (stride, 1)
+                and index_table.stride() == (stride, 1) and table.shape[1] == 3 * n_rays
+                and source.shape[0] >= 6 and table.shape[0] >= 23
+                and index_table.shape[0] >= 2 and constants.shape == (2, 2, 3)
+                and constants.is_contiguous() and constants.dtype == index_table.dtype
+                and source.dtype == table.dtype
                 and first_slot.dtype == torch.int64 and first_slot.is_contiguous()
                 and rows.dtype == torch.int32 and rows.is_contiguous()
                 and index_out.dim() == 2 and index_out.shape[1] == n
@@ -200,7 +219,8 @@ class Kernel:
                 and u_out.shape == (2, *index_out.shape) and u_out.dtype == table.dtype
                 and index_out.is_contiguous() and u_out.is_contiguous()):
             raise ValueError("fused PGC kernel: unexpected tensor layout")
-        pointers = (table.data_ptr(), stride, index_table.data_ptr(), first_slot.data_ptr(),
+        pointers = (source.data_ptr(), table.data_ptr(), stride, n_rays,
+                    index_table.data_ptr(), constants.data_ptr(), first_slot.data_ptr(),
                     rows.data_ptr(), n, index_out.shape[0], first_piece)
         tail = (scratch, index_out.data_ptr(), u_out.data_ptr())
         workers = max(1, min(torch.get_num_threads(), n // _MIN_PIECES_PER_THREAD))
@@ -239,7 +259,7 @@ def load() -> Kernel | None:
             if not target.exists():
                 _build(compiler, flags, target)
             library = ctypes.CDLL(str(target))
-            if library.hcp_pgc_version() == 3:
+            if library.hcp_pgc_version() == 4:
                 kernel = Kernel(library)
         except (OSError, subprocess.SubprocessError, AttributeError, ValueError):
             kernel = None

@@ -406,6 +406,7 @@ class _Rays:
     # (the voxel range shifted by (s + 1) / 2), a, 1/b, s. The thresholds of the tie rule
     # (see _traverse). The ray: z_1, erfc scale and offset, whether z_1 = d + k sigma.
     table: Tensor
+    source: Tensor  # (6, 3R): b, low, high, a, 1/b, s of each row (its first 3 rows: table)
     index_table: Tensor  # (4, 3R) index dtype: see _BASE, _STEP, _OSTRIDE
     pieces_per_row: Tensor  # (3R,) int32
     first_slot: Tensor  # (3R,) int64: _PIECE times the row's first piece
@@ -440,9 +441,16 @@ def _long_index_dtype(n_indices: int) -> torch.dtype:
 
 def _plan(
     camera: _Camera, mean: Tensor, sigma: Tensor, frames: slice, rows: slice, truncate: float,
-    index_dtype: torch.dtype,
+    index_dtype: torch.dtype, full: bool = True,
 ) -> _Rays:
-    """The traversal plan of some image rows of some frames (flat mean and sigma)."""
+    """The traversal plan of some image rows of some frames (flat mean and sigma).
+
+    ``full=False`` leaves out of the tables what the fused kernel reads elsewhere (it reads
+    the other axes' constants from their own rows, the ray's from the rows of axis 0, the
+    per-axis constants from the camera): the blocks ``_O1`` and ``_O2``, the thresholds, the
+    rows of axes 1 and 2 of ``_END``, ``_SCALE`` and ``_OFFSET``, ``_END_FREE`` and the other
+    axes' strides stay unwritten. Writing them costs about a third of the plan.
+    """
     unusable = ~(torch.isfinite(mean) & (mean > 0) & torch.isfinite(sigma) & (sigma > 0))
     # Placeholders keep unusable pixels' arithmetic finite; their window is emptied below.
     depth = mean.masked_fill(unusable, 1.0)
@@ -472,7 +480,8 @@ def _plan(
     empty = torch.ge(z_start, z_end).logical_or_(unusable)
     z_start.masked_fill_(empty, 0.0)
     z_end.masked_fill_(empty, 0.0)
-    own[_END, 1:] = z_end  # the same for the three rows of a ray
+    if full:
+        own[_END, 1:] = z_end  # the same for the three rows of a ray
     start_is_free = torch.ge(window_low, enter.clamp_min_(0)).masked_fill_(empty, False)
     end_is_free = torch.le(window_high, leave)
     end_is_free.masked_fill_(empty, False)
@@ -507,23 +516,27 @@ def _plan(
     first_end = torch.minimum(nearest, z_end)
     first_end_is_free = torch.ge(nearest, z_end).logical_and_(end_is_free)
     torch.maximum(first_end, z_start, out=first_end)
-    own[_END_FREE] = end_is_free
+    if full:
+        own[_END_FREE] = end_is_free
 
     erfc_scale = torch.mul(spread, -math.sqrt(2.0), out=own[_SCALE, 0]).reciprocal_()
     erfc_offset = torch.mul(depth, erfc_scale, out=own[_OFFSET, 0]).neg_()
-    own[_SCALE, 1:] = erfc_scale
-    own[_OFFSET, 1:] = erfc_offset
+    if full:
+        own[_SCALE, 1:] = erfc_scale
+        own[_OFFSET, 1:] = erfc_offset
 
     own[_A] = start
     direction = torch.mul(lift, 2, out=own[_S]).sub_(1)
     torch.abs(inverse_slope, out=own[_D])
-    own[_OTHR:_END] = camera.constants[2:4]
-    # the blocks of the other axes: row (i, r) reads the source rows (i + 1, r) and (i + 2, r)
-    first_other, second_other = own[_O1:_O2], own[_O2:_OTHR]
-    first_other[:, :2] = source[:, 1:]
-    first_other[:, 2] = source[:, 0]
-    second_other[:, 0] = source[:, 2]
-    second_other[:, 1:] = source[:, :2]
+    if full:
+        own[_OTHR:_END] = camera.constants[2:4]
+        # the blocks of the other axes: row (i, r) reads the source rows (i + 1, r) and
+        # (i + 2, r)
+        first_other, second_other = own[_O1:_O2], own[_O2:_OTHR]
+        first_other[:, :2] = source[:, 1:]
+        first_other[:, 2] = source[:, 0]
+        second_other[:, 0] = source[:, 2]
+        second_other[:, 1:] = source[:, :2]
 
     # flat index = base + s_i stride_i j + Σ_{k≠i} w_k stride_k, w_k the plane after the
     # ray's voxel along k: base = frame + v_i stride_i + s_i stride_i - Σ_{k≠i} lift_k stride_k
@@ -532,7 +545,8 @@ def _plan(
     lift_offset = lift * index_strides  # (3, R)
     base = torch.add(voxel_offset, step, out=index_table[_BASE]).add_(lift_offset)
     base.sub_(lift_offset.sum(0).sub_(frame_base))
-    index_table[_OSTRIDE:] = camera.constants[4:6]
+    if full:
+        index_table[_OSTRIDE:] = camera.constants[4:6]
 
     # ceil(n / _PIECE) in floats: exact (a quotient of small integers that is not an integer
     # lies at least 1 / _PIECE from one), and far cheaper than an integer division
@@ -542,6 +556,7 @@ def _plan(
         offset=0,
         n_rays=n_rays,
         table=own.view(_N_FIELDS, 3 * n_rays),
+        source=source.view(_OTHER, 3 * n_rays),
         index_table=index_table.view(_N_INDEX_FIELDS, 3 * n_rays),
         pieces_per_row=pieces,
         first_slot=pieces.cumsum(0).sub_(pieces).mul_(_PIECE),
@@ -725,7 +740,7 @@ def _plans(settings: _Settings, mean: Tensor, sigma: Tensor
     check = settings.pending.flags
     for frames, rows, pixels in _pixel_chunks(settings):
         rays = _plan(settings.camera, mean[pixels], sigma[pixels], frames, rows,
-                     settings.truncate, index_dtype)
+                     settings.truncate, index_dtype, full=settings.kernel is None)
         rays.offset = pixels.start
         total = rays.pieces_per_row.sum().view(1)
         if check:
@@ -752,6 +767,7 @@ def _deposit(settings: _Settings, mean: Tensor, sigma: Tensor) -> Tensor:
     scratch = settings.n_cells - 1
     work = _Workspace(mean.device, mean.dtype)
     kernel = settings.kernel
+    constants = _kernel_constants(settings.camera, _index_dtype(mean.dtype, settings.n_cells))
     for rays, pieces, n_pieces in _plans(settings, mean, sigma):
         mass = _twice_mass(rays.first_start, rays.first_end, rays.erfc_scale, rays.erfc_offset)
         grid.index_add_(0, rays.first_index.to(long_dtype), mass, alpha=0.5)
@@ -762,7 +778,8 @@ def _deposit(settings: _Settings, mean: Tensor, sigma: Tensor) -> Tensor:
                 # the erfc arguments, in place: the depths are not needed afterwards
                 arguments = torch.addcmul(fields[_OFFSET], depths, fields[_SCALE], out=depths)
             else:
-                index, arguments = _traverse_fused(kernel, rays, pieces, chunk, scratch, work)
+                index, arguments = _traverse_fused(kernel, rays, pieces, chunk, scratch, work,
+                                                   constants)
             # 2 Φ(t_end) - 2 Φ(t_start)
             start_cdf, end_cdf = arguments.erfc_()
             mass = end_cdf.sub_(start_cdf).clamp_min_(0)
@@ -770,20 +787,27 @@ def _deposit(settings: _Settings, mean: Tensor, sigma: Tensor) -> Tensor:
     return grid
 
 
+def _kernel_constants(camera: _Camera, index_dtype: torch.dtype) -> Tensor:
+    """``(2, 2, 3)`` in the index dtype: the tie thresholds ``[0]`` and the other axes'
+    strides ``[1]``, ``[·, k, i]`` for the other axis ``i + 1 + k`` of axis ``i``."""
+    return camera.constants[2:6, :, 0].reshape(2, 2, 3).to(index_dtype).contiguous()
+
+
 def _traverse_fused(kernel: _fused.Kernel, rays: _Rays, pieces: _Pieces, chunk: slice,
-                    scratch: int, work: _Workspace) -> tuple[Tensor, Tensor]:
+                    scratch: int, work: _Workspace, constants: Tensor) -> tuple[Tensor, Tensor]:
     """What :func:`_traverse` and the erfc arguments give, in one pass of the fused kernel.
 
     Returns the flat voxel index ``(_PIECE, n)`` (int32) and the erfc arguments
     ``offset + z * scale`` of each segment's start and end ``(2, _PIECE, n)``, bit for bit
-    those of the eager path.
+    those of the eager path. ``constants``: the camera's tie thresholds and other-axis
+    strides, ``(2, 2, 3)`` (see :func:`_kernel_constants`).
     """
     rows = pieces.rows[chunk]
     n = rows.numel()
     index = work.take("index_long", (_PIECE, n), torch.int32)
     arguments = work.take("depths", (2, _PIECE, n), rays.table.dtype)
-    kernel.traverse(rays.table, rays.index_table, rays.first_slot, rows, chunk.start, scratch,
-                    index, arguments)
+    kernel.traverse(rays.source, rays.table, rays.n_rays, rays.index_table, constants,
+                    rays.first_slot, rows, chunk.start, scratch, index, arguments)
     return index, arguments
 
 
