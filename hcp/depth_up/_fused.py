@@ -117,7 +117,21 @@ HCP_PGC_TRAVERSE(hcp_pgc_traverse_f32_f32, float, float, fmaf, fmaf, rintf)
 HCP_PGC_TRAVERSE(hcp_pgc_traverse_f32_f64, float, double, fmaf, fma, rintf)
 HCP_PGC_TRAVERSE(hcp_pgc_traverse_f64_f64, double, double, fma, fma, rint)
 
-int hcp_pgc_version(void) { return 4; }
+/* The rows of the pieces, and each row's first slot (the piece length times the number of
+   pieces before it): what repeat_interleave and an exclusive cumsum give, in one pass. */
+void hcp_pgc_pieces(const int32_t *pieces_per_row, int64_t m, int64_t piece,
+                    int64_t *restrict first_slot, int32_t *restrict rows)
+{
+    int64_t at = 0;
+    for (int64_t r = 0; r < m; ++r) {
+        const int32_t count = pieces_per_row[r];
+        first_slot[r] = at * piece;
+        for (int32_t k = 0; k < count; ++k) rows[at + k] = (int32_t)r;
+        at += count;
+    }
+}
+
+int hcp_pgc_version(void) { return 5; }
 """
 
 _FLAGS = ("-O3", "-shared", "-fPIC", "-ffp-contract=off", "-fno-fast-math")
@@ -186,6 +200,25 @@ class Kernel:
             ]
             self._functions[key] = function
             del value
+        self._pieces = library.hcp_pgc_pieces
+        self._pieces.restype = None
+        self._pieces.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64,
+                                 ctypes.c_void_p, ctypes.c_void_p]
+
+    def pieces(self, pieces_per_row: Tensor, piece: int, first_slot: Tensor,
+               rows: Tensor) -> None:
+        """Fill ``rows`` (int32, one entry per piece) and ``first_slot`` (int64, per row).
+
+        ``rows`` must hold exactly ``pieces_per_row.sum()`` entries.
+        """
+        m = pieces_per_row.numel()
+        if not (pieces_per_row.dtype == torch.int32 and pieces_per_row.is_contiguous()
+                and first_slot.dtype == torch.int64 and first_slot.is_contiguous()
+                and first_slot.numel() == m and rows.dtype == torch.int32
+                and rows.is_contiguous() and pieces_per_row.device.type == "cpu"):
+            raise ValueError("fused PGC kernel: unexpected tensor layout")
+        self._pieces(pieces_per_row.data_ptr(), m, piece, first_slot.data_ptr(),
+                     rows.data_ptr())
 
     def supports(self, dtype: torch.dtype, index_dtype: torch.dtype,
                  long_dtype: torch.dtype) -> bool:
@@ -259,7 +292,7 @@ def load() -> Kernel | None:
             if not target.exists():
                 _build(compiler, flags, target)
             library = ctypes.CDLL(str(target))
-            if library.hcp_pgc_version() == 4:
+            if library.hcp_pgc_version() == 5:
                 kernel = Kernel(library)
         except (OSError, subprocess.SubprocessError, AttributeError, ValueError):
             kernel = None

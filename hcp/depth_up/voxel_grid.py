@@ -559,7 +559,8 @@ def _plan(
         source=source.view(_OTHER, 3 * n_rays),
         index_table=index_table.view(_N_INDEX_FIELDS, 3 * n_rays),
         pieces_per_row=pieces,
-        first_slot=pieces.cumsum(0).sub_(pieces).mul_(_PIECE),
+        # the fused kernel's lean plan gets it from the kernel, with the pieces' rows
+        first_slot=pieces.cumsum(0).sub_(pieces).mul_(_PIECE) if full else pieces,
         erfc_scale=erfc_scale,
         erfc_offset=erfc_offset,
         first_index=first_index,
@@ -750,7 +751,12 @@ def _plans(settings: _Settings, mean: Tensor, sigma: Tensor
         else:
             values = total.tolist()
         n_pieces = int(values[0])
-        piece_rows = torch.repeat_interleave(rays.pieces_per_row, output_size=n_pieces)
+        if settings.kernel is None:
+            piece_rows = torch.repeat_interleave(rays.pieces_per_row, output_size=n_pieces)
+        else:
+            piece_rows = torch.empty(n_pieces, dtype=torch.int32)
+            rays.first_slot = torch.empty(rays.pieces_per_row.shape, dtype=torch.int64)
+            settings.kernel.pieces(rays.pieces_per_row, _PIECE, rays.first_slot, piece_rows)
         yield rays, _Pieces(piece_rows), n_pieces
 
 
