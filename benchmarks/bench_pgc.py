@@ -2,7 +2,9 @@
 
 Compares, in the same run and on the same frame:
 
-* ``probabilistic_voxel_grid`` (our traversal, no gradient),
+* ``probabilistic_voxel_grid`` (our traversal, no gradient) with its default
+  ``backend="auto"`` (on a CPU with a C compiler: the fused C kernel) and with
+  ``backend="eager"`` (torch operations only, what a GPU runs),
 * the floor: one ``torch.special.ndtr`` over the N ray-voxel crossings PGC evaluates plus one
   ``index_add_`` of N values into the grid at PGC's own voxel indices (the work no
   implementation of Eq. 1 can avoid),
@@ -143,8 +145,10 @@ def count_operations(function: Callable[[], object]) -> dict[str, Any]:
 
     Counted with a ``TorchDispatchMode``, so only what reaches the dispatcher: every ATen
     operation except those in :data:`NO_KERNEL` counts as one launch (an in-place or ``out=``
-    operation too). Synchronizations: each operation in :data:`READS` (``.item()``,
-    ``bool(tensor)`` and ``int(tensor)`` dispatch ``_local_scalar_dense``), ``repeat_interleave``
+    operation too), and so does each call of the fused PGC kernel (``by_operation``:
+    ``"fused_kernel"``), which is not an ATen operation. Synchronizations: each operation in
+    :data:`READS` (``.item()``, ``bool(tensor)`` and ``int(tensor)`` dispatch
+    ``_local_scalar_dense``), ``repeat_interleave``
     without ``output_size``, each ``Tensor.tolist()`` (patched for the call: on the CPU it
     does not dispatch), each copy from the host to another device that is not
     ``non_blocking`` and each copy from a device to the host, and each ``lift_fresh`` (a
@@ -198,12 +202,29 @@ def count_operations(function: Callable[[], object]) -> dict[str, Any]:
             read()
         return original(self)
 
+    # the fused kernel's calls (ctypes, not ATen) count as launches too
+    from hcp.depth_up import _fused
+
+    methods = {name: getattr(_fused.Kernel, name) for name in ("traverse", "pieces")}
+
+    def launch(method):  # noqa: ANN001, ANN202
+        def counted(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+            counts["operations"] += 1
+            counts["by_operation"]["fused_kernel"] = (
+                counts["by_operation"].get("fused_kernel", 0) + 1)
+            return method(*args, **kwargs)
+        return counted
+
     torch.Tensor.tolist = tolist
+    for name, method in methods.items():
+        setattr(_fused.Kernel, name, launch(method))
     try:
         with Counter():
             function()
     finally:
         torch.Tensor.tolist = original
+        for name, method in methods.items():
+            setattr(_fused.Kernel, name, method)
     return counts
 
 
@@ -250,6 +271,13 @@ def busy_process() -> Iterator[int]:
         process.wait()
 
 
+def _default_backend(maps: torch.Tensor) -> str:
+    """What ``backend="auto"`` runs on these maps: ``"fused"`` or ``"eager"``."""
+    from hcp.depth_up import voxel_grid
+
+    return "eager" if voxel_grid._fused_kernel("auto", maps, 1) is None else "fused"
+
+
 def run(device: torch.device, quick: bool, repeats: int, threads: list[int]
         ) -> dict[str, Any]:
     """PGC, its floors and the binary grid on one frame, per thread count, and the extra rows.
@@ -292,9 +320,12 @@ def run(device: torch.device, quick: bool, repeats: int, threads: list[int]
     def pgc() -> object:
         return probabilistic_voxel_grid(mean, sigma, *arguments)
 
-    functions = {"pgc": pgc, "floor": floor_ndtr, "floor_erfc": floor_erfc,
-                 "binary": lambda: binary_voxel_grid(mean, *arguments)}
-    measured: dict[str, Any] = {"threads": {}}
+    def pgc_eager() -> object:
+        return probabilistic_voxel_grid(mean, sigma, *arguments, backend="eager")
+
+    functions = {"pgc": pgc, "pgc_eager": pgc_eager, "floor": floor_ndtr,
+                 "floor_erfc": floor_erfc, "binary": lambda: binary_voxel_grid(mean, *arguments)}
+    measured: dict[str, Any] = {"threads": {}, "backend": _default_backend(mean)}
     if device.type == "cuda":
         measured["threads"]["gpu"] = interleaved_medians(functions, repeats, sync)
     else:
@@ -308,8 +339,8 @@ def run(device: torch.device, quick: bool, repeats: int, threads: list[int]
             loaded = {}
             for count in threads:
                 with torch_threads(count):
-                    loaded[str(count)] = interleaved_medians({"pgc": pgc}, few, sync,
-                                                             warm_up=False)
+                    loaded[str(count)] = interleaved_medians(
+                        {"pgc": pgc, "pgc_eager": pgc_eager}, few, sync, warm_up=False)
         measured["loaded"] = loaded
 
     frames = [synthetic_frame(height, width, intrinsics, seed) for seed in range(6)]
@@ -327,6 +358,7 @@ def run(device: torch.device, quick: bool, repeats: int, threads: list[int]
 
     with torch_threads(1):
         forward = count_operations(pgc)
+        forward_eager = count_operations(pgc_eager)
         grad_mean, grad_sigma = mean.clone().requires_grad_(), sigma.clone().requires_grad_()
         output = probabilistic_voxel_grid(grad_mean, grad_sigma, *arguments)
         backward_counts = count_operations(backward)
@@ -339,6 +371,9 @@ def run(device: torch.device, quick: bool, repeats: int, threads: list[int]
         "backward_synchronizations": backward_counts["synchronizations"],
         "batch_operations_per_frame": batched["operations"] / 6,
         "batch_synchronizations_per_frame": batched["synchronizations"] / 6,
+        "forward_operations_eager": forward_eager["operations"],
+        "forward_synchronizations_eager": forward_eager["synchronizations"],
+        "forward_fused_kernel_calls": forward["by_operation"].get("fused_kernel", 0),
     }
     if device.type == "cuda":
         counts["cuda_sync_debug_forward"] = cuda_synchronizations(pgc)
@@ -355,6 +390,8 @@ def run(device: torch.device, quick: bool, repeats: int, threads: list[int]
 
 
 TIMED = ("pgc", "floor", "floor_erfc", "binary")
+#: Timed in newer runs only (``report`` reads older JSON without them).
+OPTIONAL = ("pgc_eager",)
 
 
 def _met(ok: bool) -> str:
@@ -372,7 +409,10 @@ def _rows(result: dict) -> list[tuple[str, dict[str, float]]]:
                 if device != "cpu":
                     where = device
                 label = where + (", CPU time of the thread" if clock else ", wall")
-                rows.append((label, {name: t[name + clock] for name in TIMED}))
+                timings = {name: t[name + clock] for name in TIMED}
+                timings.update({name: t[name + clock] for name in OPTIONAL
+                                if name + clock in t})
+                rows.append((label, timings))
     return rows
 
 
@@ -403,12 +443,21 @@ def report(result: dict) -> str:
     height, width = result["frame"]
     grid = " × ".join(str(n) for n in result["grid_shape"])
     first = next(iter(result["devices"].values()))
+    backend = first.get("backend", "eager")
+    eager_rows = all("pgc_eager" in t for _, t in _rows(result))
     table = []
     for label, t in _rows(result):
-        table.append([label, f"{1e3 * t['pgc']:.1f}", f"{1e3 * t['floor']:.1f}",
-                      f"{t['pgc'] / t['floor']:.2f}", f"{1e3 * t['floor_erfc']:.1f}",
-                      f"{t['pgc'] / t['floor_erfc']:.2f}", f"{1e3 * t['binary']:.1f}",
-                      f"{t['pgc'] / t['binary']:.1f}"])
+        row = [label, f"{1e3 * t['pgc']:.1f}", f"{1e3 * t['floor']:.1f}",
+               f"{t['pgc'] / t['floor']:.2f}"]
+        if eager_rows:
+            row += [f"{1e3 * t['pgc_eager']:.1f}", f"{t['pgc_eager'] / t['floor']:.2f}"]
+        row += [f"{1e3 * t['floor_erfc']:.1f}", f"{t['pgc'] / t['floor_erfc']:.2f}",
+                f"{1e3 * t['binary']:.1f}", f"{t['pgc'] / t['binary']:.1f}"]
+        table.append(row)
+    header = ["device / clock", "PGC ms", "floor ms", "PGC / floor"]
+    if eager_rows:
+        header += ["PGC eager ms", "eager / floor"]
+    header += ["erfc floor ms", "PGC / erfc floor", "binary ms", "PGC / binary"]
     threads = args["threads"]
     lines = [
         "### PGC vs binary voxelization (`bench_pgc.py`)",
@@ -419,10 +468,13 @@ def report(result: dict) -> str:
         f"crossings. Torch CPU threads: {threads[0]} (torch's default here) and 1; medians of "
         f"{args['repeats']} interleaved repeats after a warm-up (the loaded and batch rows: "
         f"at most 3, without a warm-up of their own). The floor is one `ndtr` over the "
-        f"crossings plus one `index_add_`; the erfc floor uses `erfc` instead of `ndtr`.",
+        f"crossings plus one `index_add_`; the erfc floor uses `erfc` instead of `ndtr`. "
+        f"PGC: the default options (`backend='auto'`, which ran the **{backend}** "
+        f"traversal on the CPU here)"
+        + ("; PGC eager: `backend='eager'` (torch operations only, what a GPU runs)."
+           if eager_rows else "."),
         "",
-        markdown_table(["device / clock", "PGC ms", "floor ms", "PGC / floor", "erfc floor ms",
-                        "PGC / erfc floor", "binary ms", "PGC / binary"], table),
+        markdown_table(header, table),
         "",
     ]
     default = str(threads[0])
@@ -432,8 +484,10 @@ def report(result: dict) -> str:
                   f"{'met' if ratio <= 3 else '**not met**'})"
                   if label.startswith(f"cpu, {default} thread") or not label.startswith("cpu")
                   else "")
+        eager = (f"; backend='eager': {t['pgc_eager'] / t['floor']:.2f}×"
+                 if "pgc_eager" in t else "")
         lines.append(f"* {label}: PGC / floor **{ratio:.2f}×**{target}, PGC / binary "
-                     f"{t['pgc'] / t['binary']:.1f}×")
+                     f"{t['pgc'] / t['binary']:.1f}×{eager}")
     for device, measured in result["devices"].items():
         loaded = measured.get("loaded")
         if loaded and len(loaded) > 1:
@@ -444,7 +498,11 @@ def report(result: dict) -> str:
                 f"{default} threads, {1e3 * one:.1f} ms at 1 thread: {default} threads / 1 "
                 f"thread **{many / one:.2f}×** (target ≤ 2: {_met(many / one <= 2)}); "
                 f"against one thread without it ({1e3 * idle:.1f} ms) "
-                f"{many / idle:.2f}× at {default} threads, {one / idle:.2f}× at 1 thread")
+                f"{many / idle:.2f}× at {default} threads, {one / idle:.2f}× at 1 thread"
+                + (f"; backend='eager': {1e3 * loaded[default]['pgc_eager']:.1f} ms / "
+                   f"{1e3 * loaded['1']['pgc_eager']:.1f} ms = "
+                   f"{loaded[default]['pgc_eager'] / loaded['1']['pgc_eager']:.2f}×"
+                   if "pgc_eager" in loaded["1"] else ""))
         batch = measured["batch"]
         per_frame = batch["batch"] / batch["frames"]
         ratio = per_frame / batch["single"]
@@ -472,6 +530,10 @@ def report(result: dict) -> str:
             f"{c['batch_synchronizations_per_frame']:.2f} synchronizations per frame "
             f"(target: no more than one frame alone: "
             f"{_met(batch_no_worse)})"
+            + (f"; of the forward operations {c['forward_fused_kernel_calls']} are calls of the "
+               f"fused kernel; backend='eager': {c['forward_operations_eager']} operations, "
+               f"{c['forward_synchronizations_eager']} synchronizations"
+               if "forward_operations_eager" in c else "")
             + (f"; CUDA sync debug mode: {c['cuda_sync_debug_forward']} synchronizations"
                if "cuda_sync_debug_forward" in c else ""))
     lines.append(f"* voxels with M_p > 0: {int(first['nonzero']):,}, with M_p > 0.5: "
@@ -508,7 +570,7 @@ def main(argv: list[str] | None = None) -> None:
           f"{args.repeats}; 'thr': CPU time of this thread, else wall time")
     print(f"{'device':<16}{'pixels':>7}{'crossings N':>13}{'PGC ms':>9}{'floor ms':>10}"
           f"{'PGC/floor':>11}{'erfc floor ms':>15}{'PGC/erfc':>10}{'binary ms':>11}"
-          f"{'PGC/binary':>12}")
+          f"{'PGC/binary':>12}{'eager ms':>10}{'eager/floor':>13}")
     measured: dict[str, dict[str, Any]] = {}
     for device in devices:
         t = run(device, args.quick, args.repeats, threads)
@@ -522,11 +584,16 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"{label:<16}{int(t['pixels']):>7}{int(t['crossings']):>13}"
                       f"{1e3 * pgc:>9.1f}{1e3 * floor:>10.1f}{pgc / floor:>11.2f}"
                       f"{1e3 * erfc_floor:>15.1f}{pgc / erfc_floor:>10.2f}"
-                      f"{1e3 * binary:>11.1f}{pgc / binary:>12.1f}")
+                      f"{1e3 * binary:>11.1f}{pgc / binary:>12.1f}"
+                      f"{1e3 * timings['pgc_eager' + clock]:>10.1f}"
+                      f"{timings['pgc_eager' + clock] / floor:>13.2f}")
         if "loaded" in t:
-            loaded = ", ".join(f"{n} threads {1e3 * v['pgc']:.1f} ms"
+            loaded = ", ".join(f"{n} threads {1e3 * v['pgc']:.1f} ms (eager "
+                               f"{1e3 * v['pgc_eager']:.1f} ms)"
                                for n, v in t["loaded"].items())
             print(f"{device.type}: one busy process beside it: PGC {loaded}")
+        print(f"{device.type}: PGC ms: backend='auto' (it ran the {t['backend']} traversal); "
+              f"eager ms: backend='eager'")
         batch = t["batch"]
         print(f"{device.type}: batch of 6: {1e3 * batch['batch'] / 6:.1f} ms per frame, one "
               f"frame {1e3 * batch['single']:.1f} ms")

@@ -187,6 +187,26 @@ def test_pgc_section(runner):
     assert "no CUDA device in this run" in text
 
 
+def test_pgc_section_with_both_backends(runner):
+    # newer runs time backend='eager' beside the default and count the fused kernel's calls
+    eager = {"pgc_eager": 0.9, "pgc_eager_cpu": 0.85}
+    cpu = PGC["devices"]["cpu"]
+    result = {**PGC, "devices": {"cpu": {
+        **cpu, "backend": "fused",
+        "threads": {n: {**row, **eager} for n, row in cpu["threads"].items()},
+        "loaded": {"2": {"pgc": 0.9, "pgc_eager": 2.0}, "1": {"pgc": 0.6, "pgc_eager": 1.0}},
+        "counts": {**cpu["counts"], "forward_operations_eager": 284,
+                   "forward_synchronizations_eager": 2, "forward_fused_kernel_calls": 5}}}}
+    text = runner.load_report(BENCHMARKS / "bench_pgc.py")(result)
+    assert "which ran the **fused** traversal on the CPU here" in text
+    assert "| PGC eager ms | eager / floor |" in text
+    assert "| cpu, 2 threads, wall | 420.0 | 150.0 | 2.80 | 900.0 | 6.00 | 100.0 |" in text
+    assert "PGC / binary 10.0×; backend='eager': 6.00×" in text
+    assert "backend='eager': 2000.0 ms / 1000.0 ms = 2.00×" in text
+    assert ("5 are calls of the fused kernel; backend='eager': 284 operations, "
+            "2 synchronizations") in text
+
+
 def test_demo_section(runner):
     text = runner.load_report(BENCHMARKS / "bench_demo.py")(DEMO)
     assert text.startswith("### End-to-end demo")

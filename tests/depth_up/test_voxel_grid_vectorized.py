@@ -198,7 +198,7 @@ class _Counter(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def _count(maps, camera, backward=False):
+def _count(maps, camera, backward=False, backend="auto"):
     counter = _Counter()
     original = torch.Tensor.tolist
     reads = []
@@ -211,7 +211,7 @@ def _count(maps, camera, backward=False):
     torch.Tensor.tolist = tolist
     try:
         with counter:
-            grid = probabilistic_voxel_grid(mean, sigma, *camera)
+            grid = probabilistic_voxel_grid(mean, sigma, *camera, backend=backend)
             if backward:
                 grid.sum().backward()
     finally:
@@ -219,23 +219,26 @@ def _count(maps, camera, backward=False):
     return counter.ops, counter.reads + len(reads)
 
 
-def test_number_of_operations_does_not_grow_with_the_image():
+@pytest.mark.parametrize("backend", ["eager", "fused"])
+def test_number_of_operations_does_not_grow_with_the_image(backend):
     # the operations per call depend on the number of chunks, not on rays or crossings
     maps, camera = scene(11, height=6, width=8)
     bigger_maps, bigger_camera = scene(11, height=24, width=32)
-    small, big = _count(maps, camera), _count(bigger_maps, bigger_camera)
+    small, big = (_count(maps, camera, backend=backend),
+                  _count(bigger_maps, bigger_camera, backend=backend))
     assert small == big
     ops, reads = small
     assert ops <= 250 and reads == 1  # one read: the number of pieces (with the checks)
-    backward_ops, backward_reads = _count(maps, camera, backward=True)
+    backward_ops, backward_reads = _count(maps, camera, backward=True, backend=backend)
     assert backward_ops - ops <= 300 and backward_reads == 2
 
 
-def test_a_batch_costs_no_more_operations_than_one_frame():
+@pytest.mark.parametrize("backend", ["eager", "fused"])
+def test_a_batch_costs_no_more_operations_than_one_frame(backend):
     single, camera = scene(12, height=6, width=8)
     batch, batch_camera = scene(12, height=6, width=8, batch=6)
     (batch_ops, batch_reads), (single_ops, single_reads) = (
-        _count(batch, batch_camera), _count(single, camera))
+        _count(batch, batch_camera, backend=backend), _count(single, camera, backend=backend))
     assert batch_reads == single_reads == 1
     assert batch_ops <= single_ops + 10  # per-frame cameras: a few more small operations
     assert math.isfinite(float(probabilistic_voxel_grid(*batch, *batch_camera).sum()))

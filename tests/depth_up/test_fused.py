@@ -1,0 +1,158 @@
+"""The fused C traversal kernel of PGC (``hcp/depth_up/_fused.py``) against the eager path.
+
+The kernel repeats the eager traversal's float operations in the same order (an fma where
+torch's ``addcmul`` is one), so grids must be equal bit for bit, not just close; the eager
+path itself is checked against the slow column-loop reference in
+``test_voxel_grid_vectorized.py``. Also: the fallback to the eager path without a compiler,
+the errors of ``backend``, and the build into the cache directory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from depth_up import _loop_pgc as loop
+from depth_up.test_voxel_grid_vectorized import scene
+
+from hcp.depth_up import _fused, voxel_grid
+from hcp.depth_up import probabilistic_voxel_grid as pgc
+
+
+@pytest.fixture
+def kernel():
+    loaded = _fused.load()
+    assert loaded is not None, "the fused kernel did not build: is a C compiler installed?"
+    return loaded
+
+
+def both(maps, camera, **options):
+    return (pgc(*maps, *camera, backend="eager", **options),
+            pgc(*maps, *camera, backend="fused", **options))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fused_grid_is_the_eager_grid_bit_for_bit(kernel, seed):
+    maps, camera = scene(100 + seed)
+    eager, fused = both(maps, camera)
+    assert torch.equal(eager, fused)
+    assert eager.sum() > 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_batch_with_a_camera_per_frame_and_both_dtypes(kernel, dtype):
+    maps, camera = scene(7, batch=3)
+    maps = tuple(m.to(dtype) for m in maps)
+    eager, fused = both(maps, camera, truncate=2.5)
+    assert fused.dtype == dtype and torch.equal(eager, fused)
+
+
+@pytest.mark.parametrize(("ray_chunk", "crossing_chunk"), [(1, 1), (5, 7), (40, 3)])
+def test_chunks_of_every_size(kernel, ray_chunk, crossing_chunk):
+    maps, camera = scene(8)
+    eager, fused = both(maps, camera, ray_chunk=ray_chunk, crossing_chunk=crossing_chunk)
+    assert torch.equal(eager, fused)
+
+
+@pytest.mark.parametrize("piece", [1, 3])
+def test_any_piece_length(kernel, monkeypatch, piece):
+    monkeypatch.setattr(voxel_grid, "_PIECE", piece)
+    maps, camera = scene(9)
+    eager, fused = both(maps, camera, crossing_chunk=11)
+    assert torch.equal(eager, fused)
+
+
+def test_a_large_frame_split_across_threads(kernel):
+    # a road-like frame big enough for the kernel to split its slices across two threads
+    # (at least 2 * 2**14 pieces); float32, as a depth network gives it
+    rng = np.random.default_rng(3)
+    height, width = 60, 400
+    mean = torch.tensor(rng.uniform(2.0, 30.0, (height, width)), dtype=torch.float32)
+    sigma = torch.tensor(rng.uniform(0.05, 2.0, (height, width)), dtype=torch.float32)
+    pose = torch.tensor([[0.0, 0.0, 1.0, 0.27], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, -0.08],
+                         [0.0, 0.0, 0.0, 1.0]])
+    camera = ((350.0, 350.0, 200.0, 20.0), pose, (0.0, -12.8, -2.0), 0.2, (160, 128, 24))
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        eager, fused = both((mean, sigma), camera)
+    finally:
+        torch.set_num_threads(previous)
+    assert torch.equal(eager, fused)
+    assert (fused > 0).sum() > 1000
+
+
+def test_the_fused_grid_is_the_reference_grid(kernel):
+    # the fused path against the slow column-loop reference directly, as the eager one is
+    maps, camera = scene(5)
+    fused = pgc(*maps, *camera, backend="fused")
+    expected = loop.probabilistic_voxel_grid(*maps, *camera)
+    torch.testing.assert_close(fused, expected, rtol=0, atol=1e-12)
+
+
+def test_gradient_through_mean_and_sigma_is_unchanged(kernel):
+    # the forward pass is fused, the backward pass eager: both equal the all-eager ones
+    maps, camera = scene(13)
+    gradients = []
+    for backend in ("eager", "fused"):
+        mean, sigma = (m.clone().requires_grad_() for m in maps)
+        grid = pgc(mean, sigma, *camera, backend=backend)
+        (grid * torch.linspace(0, 1, grid.numel()).view_as(grid)).sum().backward()
+        gradients.append((grid.detach(), mean.grad, sigma.grad))
+    for eager, fused in zip(*gradients, strict=True):
+        assert torch.equal(eager, fused)
+    assert gradients[0][1].abs().sum() > 0
+
+
+@pytest.mark.parametrize("backend", ["compiled", "EAGER", "", None, 1])
+def test_bad_backend(backend):
+    maps, camera = scene(1)
+    with pytest.raises(ValueError, match="backend: expected one of 'auto', 'eager', 'fused'"):
+        pgc(*maps, *camera, backend=backend)
+
+
+def test_without_a_kernel_auto_is_eager_and_fused_is_an_error(monkeypatch):
+    maps, camera = scene(2)
+    expected = pgc(*maps, *camera, backend="eager")
+    monkeypatch.setattr(_fused, "load", lambda: None)
+    assert torch.equal(pgc(*maps, *camera), expected)
+    with pytest.raises(RuntimeError, match="backend='fused': the kernel could not be built"):
+        pgc(*maps, *camera, backend="fused")
+
+
+def test_maps_off_the_cpu_take_the_eager_path():
+    maps = torch.empty(2, 3, device="meta")
+    assert voxel_grid._fused_kernel("auto", maps, 100) is None
+    with pytest.raises(RuntimeError, match="on meta, the fused kernel runs on the CPU only"):
+        voxel_grid._fused_kernel("fused", maps, 100)
+
+
+def test_no_kernel_where_the_compiler_fails(monkeypatch, tmp_path):
+    monkeypatch.setattr(_fused, "_loaded", {})
+    monkeypatch.setenv("HCP_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", "false")  # a program that exits with an error
+    assert _fused.load() is None
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    assert _fused.load() is None
+    assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
+
+
+def test_the_kernel_is_built_into_the_cache_directory(kernel, monkeypatch, tmp_path):
+    monkeypatch.setattr(_fused, "_loaded", {})
+    monkeypatch.setenv("HCP_CACHE_DIR", str(tmp_path / "cache"))
+    built = _fused.load()
+    assert built is not None
+    libraries = list((tmp_path / "cache").glob("pgc_kernel_*"))
+    assert len(libraries) == 1
+    monkeypatch.setattr(_fused, "_loaded", {})
+    assert _fused.load() is not None  # loaded from the cache, not built again
+    assert list((tmp_path / "cache").glob("pgc_kernel_*")) == libraries
+
+
+def test_the_kernel_reads_the_fields_where_the_plan_writes_them():
+    # the C source numbers the table's fields literally; they must match voxel_grid's
+    v = voxel_grid
+    assert (v._A, v._INV, v._S, v._P, v._D, v._N) == (0, 1, 2, 3, 4, 5)
+    assert (v._O1, v._O2, v._OTHR, v._OTHER, v._OWN) == (6, 12, 18, 6, 3)
+    assert (v._END, v._SCALE, v._OFFSET) == (20, 21, 22)
+    assert (v._BASE, v._STEP, v._OSTRIDE) == (0, 1, 2)
