@@ -27,6 +27,10 @@ the piece's ``_PIECE`` crossings; slots past the pair's last crossing (the paddi
 the host is the number of pieces of a pixel chunk (one read per chunk, which also carries the
 validity checks of camera tensors); pieces are processed in slices of ``crossing_chunk``
 crossings to bound the memory.
+
+On a CPU, ``backend="auto"`` (the default) runs each slice through a fused C kernel
+(:mod:`hcp.depth_up._fused`) instead of the torch operations of :func:`_traverse`: the same
+float operations in the same order, one pass, the same grid bit for bit.
 """
 
 from __future__ import annotations
