@@ -22,20 +22,35 @@ def _first_index(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask)[0])
 
 
+#: The most rows one BLAS matrix-vector product gets. OpenBLAS runs larger products on
+#: several threads, and waking them costs milliseconds per call (measured: 8 ms for 80,000 x 20
+#: float32 rows on an idle 2-core machine, 12 ms beside one busy process, against 0.2 ms on
+#: one thread), so row sums go through BLAS in blocks it runs on the calling thread.
+BLAS_BLOCK_ROWS = 16384
+
+
 def _row_sums(array: np.ndarray) -> np.ndarray:
     """Row sums in one pass; NaN/inf anywhere in a row make its sum non-finite.
 
     float32/float64 use a BLAS matrix-vector product with a ones vector (several times faster
-    than ``sum(axis=1)`` on short rows); its rounding error (~K·eps) is far below the tolerance.
+    than ``sum(axis=1)`` on short rows), in blocks of :data:`BLAS_BLOCK_ROWS` rows; its
+    rounding error (~K·eps) is far below the tolerance.
     """
     if array.dtype == np.float16:
         return array.sum(axis=1, dtype=np.float32)
-    return array @ np.ones(array.shape[1], dtype=array.dtype)
+    ones = np.ones(array.shape[1], dtype=array.dtype)
+    if array.shape[0] <= BLAS_BLOCK_ROWS:
+        return array @ ones
+    sums = np.empty(array.shape[0], dtype=array.dtype)
+    for start in range(0, array.shape[0], BLAS_BLOCK_ROWS):
+        np.matmul(array[start : start + BLAS_BLOCK_ROWS], ones,
+                  out=sums[start : start + BLAS_BLOCK_ROWS])
+    return sums
 
 
 _FLOAT16_FINITE_MAX_BITS = 0x7BFF  # bit pattern of the largest finite float16 (65504)
 _FLOAT16_SCALE = np.float32(2.0**112)
-_SUM_BLOCK_ROWS = 16384
+_SUM_BLOCK_ROWS = BLAS_BLOCK_ROWS
 
 
 def _float16_row_sums(bits: np.ndarray) -> np.ndarray:

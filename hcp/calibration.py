@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from hcp._plane_rows import PlaneRows
 from hcp._validation import validated_blocks
 from hcp.quantile import kth_smallest_by_group
 from hcp.scores import lac_scores
@@ -55,15 +56,21 @@ class CalibrationStage(ABC):
     #: :meth:`score_rows` scores every row, in order, and a row's group is its label (CCCP):
     #: in memory the labels then serve as the groups as they are, without a copy.
     groups_are_labels: bool = False
+    #: :meth:`code_rows` reads the rows only through :func:`float16_codes`, ``.dtype``,
+    #: ``.shape`` and ``rows[index]``, so a :class:`hcp._plane_rows.PlaneRows` (rows gathered
+    #: lazily off a scan's class planes) serves it as it is.
+    codes_plane_rows: bool = False
+    #: The same for :meth:`score_rows` (stages that score a few rows of each chunk).
+    scores_plane_rows: bool = False
 
     @abstractmethod
     def score_rows(
-        self, probabilities: np.ndarray, labels: np.ndarray
+        self, probabilities: np.ndarray | PlaneRows, labels: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """Scores (float64), groups (negative = unused; ``None`` = all in group 0), tally."""
 
     def code_rows(
-        self, probabilities: np.ndarray, labels: np.ndarray
+        self, probabilities: np.ndarray | PlaneRows, labels: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None] | None:
         """Like :meth:`score_rows`, with each score given by its code: a uint16 index into
         :func:`lac_code_scores` (the float16 bit pattern of ``p_y``) — or ``None`` when the
@@ -107,7 +114,7 @@ def group_counts(groups: np.ndarray | None, n_rows: int, n_groups: int) -> np.nd
     return np.bincount(used, minlength=n_groups)[:n_groups].astype(np.int64)
 
 
-def float16_codes(probabilities: np.ndarray, labels: np.ndarray) -> np.ndarray:
+def float16_codes(probabilities: np.ndarray | PlaneRows, labels: np.ndarray) -> np.ndarray:
     """The bit pattern (uint16) of ``p_y`` in each row of float16 ``probabilities``.
 
     Examples
@@ -117,6 +124,8 @@ def float16_codes(probabilities: np.ndarray, labels: np.ndarray) -> np.ndarray:
     >>> lac_code_scores()[codes].tolist()
     [0.25, 0.5]
     """
+    if isinstance(probabilities, PlaneRows):
+        return probabilities.label_codes(labels)
     n, k = probabilities.shape
     if not probabilities.flags.c_contiguous:  # e.g. F-ordered rows of a voxel volume
         return probabilities[np.arange(n), labels].view(np.uint16)

@@ -26,6 +26,7 @@ __all__ = ["ClassConditionalConformalClassifier"]
 
 class _PerClassStage(CalibrationStage):
     groups_are_labels = True
+    codes_plane_rows = True
 
     def __init__(self, model, params: dict, alphas: np.ndarray):
         self.model, self.params, self.alphas = model, params, alphas

@@ -29,6 +29,7 @@ from hcp._array_api import (
 from hcp._base import ConformalClassifierMixin
 from hcp._sets import FloorComparison, RowFill, lac_floors
 from hcp._validation import (
+    BLAS_BLOCK_ROWS,
     SUM_TOLERANCE,
     check_alpha,
     check_class_alpha,
@@ -168,6 +169,17 @@ class _Float32KL:
         self.band = 1024.0 * first_order
 
     def __call__(self, rows: np.ndarray) -> np.ndarray:
+        # Blocks of at most BLAS_BLOCK_ROWS rows: a larger matrix-vector product may start
+        # BLAS threads, which cost milliseconds per call (far more on shared cores).
+        if rows.shape[0] <= BLAS_BLOCK_ROWS:
+            return self._estimate(rows)
+        out = np.empty(rows.shape[0], dtype=np.float32)
+        for start in range(0, rows.shape[0], BLAS_BLOCK_ROWS):
+            out[start : start + BLAS_BLOCK_ROWS] = self._estimate(
+                rows[start : start + BLAS_BLOCK_ROWS])
+        return out
+
+    def _estimate(self, rows: np.ndarray) -> np.ndarray:
         if rows.dtype == np.float16:
             # (bits << 13) read as float32 is the float16 value times 2^-112, exactly
             # (subnormals included; the sign bit is dropped, so -0 reads as +0): several times
@@ -188,6 +200,7 @@ class _GeometricStage(CalibrationStage):
     """Algorithm 1, lines 2-5: q_o^y on the geometric scores of rows labelled y, y in Y_r."""
 
     collect_first = True  # rare-class rows: a few per 10^4 voxels
+    codes_plane_rows = scores_plane_rows = True  # both index the rare-class rows
 
     def __init__(self, model: HierarchicalConformalClassifier):
         self.model = model
@@ -236,6 +249,8 @@ class _GeometricStage(CalibrationStage):
 
 class _SemanticStage(CalibrationStage):
     """Algorithm 1, lines 6-16: α_o^y of non-rare classes, α_s^y, and q_s^y on occupied rows."""
+
+    codes_plane_rows = scores_plane_rows = True  # both index the non-background rows
 
     def __init__(self, model: HierarchicalConformalClassifier):
         self.model = model

@@ -20,6 +20,7 @@ __all__ = ["SplitConformalClassifier"]
 
 class _MarginalStage(CalibrationStage):
     n_groups = 1
+    codes_plane_rows = True
 
     def __init__(self, model: SplitConformalClassifier, params: dict, alpha: float):
         self.model, self.params, self.alpha = model, params, alpha

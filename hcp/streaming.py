@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from hcp._plane_rows import PlaneRows
 from hcp._validation import (
     as_probability_array,
     check_labels,
@@ -39,6 +40,7 @@ __all__ = ["fit_streaming"]
 _SIGN = np.uint64(1 << 63)
 _DIGIT_BITS = 16
 _DIGITS = 1 << _DIGIT_BITS
+_CODE_BITS = N_CODES.bit_length() - 1  # a group's codes are its bins g * N_CODES + code
 
 
 def _keys(scores: np.ndarray) -> np.ndarray:
@@ -175,10 +177,15 @@ class PassTask:
         self.n_classes, self.check, self.cap = n_classes, check, cap
 
     def __call__(self, probabilities: Any, labels: Any, name: str, offset: int = 0) -> dict:
-        probabilities, labels = validate_chunk(probabilities, labels, self.n_classes,
-                                               self.check, name, offset)
+        if isinstance(probabilities, PlaneRows):
+            probabilities, labels = self._plane_rows(probabilities, labels, name, offset)
+        else:
+            probabilities, labels = validate_chunk(probabilities, labels, self.n_classes,
+                                                   self.check, name, offset)
         if self.kind == FIRST:
             return self._first(probabilities, labels)
+        if isinstance(probabilities, PlaneRows) and not self.stage.scores_plane_rows:
+            probabilities = probabilities.materialize()
         scores, groups, _ = self.stage.score_rows(probabilities, labels)
         if groups is None:
             groups = np.zeros(scores.shape[0], dtype=np.int64)
@@ -190,22 +197,47 @@ class PassTask:
         index = groups[rows] * _DIGITS + selection.digits(keys[rows])
         return {"histogram": np.bincount(index, minlength=selection.n_groups * _DIGITS)}
 
-    def _first(self, probabilities: np.ndarray, labels: np.ndarray) -> dict:
+    def _plane_rows(self, rows: PlaneRows, labels: Any, name: str, offset: int
+                    ) -> tuple[PlaneRows | np.ndarray, np.ndarray]:
+        """:func:`validate_chunk` of rows kept as class planes, without gathering them."""
+        if rows.shape[1] < 2 or (self.n_classes is not None
+                                 and rows.shape[1] != self.n_classes):
+            # the ordinary checks word the error
+            return validate_chunk(rows.materialize(), labels, self.n_classes, self.check,
+                                  name, offset)
+        if self.check:
+            rows.check_values(f"{name} probabilities", offset)
+            labels = check_labels(labels, rows.shape[1], rows.shape[0], f"{name} labels")
+        else:
+            labels = np.asarray(labels, dtype=np.int64)
+        if self.kind == FIRST and not self.stage.codes_plane_rows:
+            return rows.materialize(), labels
+        return rows, labels
+
+    def _first(self, probabilities: np.ndarray | PlaneRows, labels: np.ndarray) -> dict:
         stage, n_groups = self.stage, self.stage.n_groups
         partial: dict = {"rows": probabilities.shape[0], "codes": None, "histogram": None}
         coded = stage.code_rows(probabilities, labels)
         if coded is not None:
             codes, groups, tally = coded
-            n_scored = codes.shape[0]
             if groups is None:
-                index = codes.astype(np.int64)
+                index = codes.astype(np.intp)
             else:
-                used = groups >= 0
-                index = groups[used] * N_CODES + codes[used]
-            partial["codes"] = np.bincount(index, minlength=n_groups * N_CODES)
+                if groups.shape[0] and groups.min() < 0:
+                    used = groups >= 0
+                    groups, codes = groups[used], codes[used]
+                index = groups.astype(np.intp)
+                index <<= _CODE_BITS
+                index |= codes
+            histogram = np.bincount(index, minlength=n_groups * N_CODES)
+            partial["codes"] = histogram
+            # every coded row with a group is in the histogram: its sums are the group counts
+            partial["counts"] = histogram.reshape(n_groups, N_CODES).sum(axis=1)
             if stage.collect_first:
                 partial["candidates"] = (np.empty(0, dtype=np.int64), np.empty(0))
         else:
+            if isinstance(probabilities, PlaneRows) and not stage.scores_plane_rows:
+                probabilities = probabilities.materialize()
             scores, groups, tally = stage.score_rows(probabilities, labels)
             n_scored = scores.shape[0]
             if groups is None:
@@ -218,7 +250,7 @@ class PassTask:
                 kept = int(np.count_nonzero(rows))
                 partial["candidates"] = ((groups[rows], scores[rows]) if kept <= self.cap
                                          else None)
-        partial["counts"] = group_counts(groups, n_scored, n_groups)
+            partial["counts"] = group_counts(groups, n_scored, n_groups)
         if stage.tally_size:
             partial["tally"] = (np.zeros(stage.tally_size, dtype=np.int64)
                                 if tally is None else np.asarray(tally, dtype=np.int64))
@@ -395,7 +427,8 @@ def fit_streaming(model: Any, chunks: Iterable, *, max_candidates: int = 4_000_0
     first = next(pending, None)
     if first is None:
         raise ValueError("chunks: no chunks to calibrate on")
-    n_classes = as_probability_array(first[1], "chunk 0 probabilities").shape[1]
+    n_classes = (first[1].shape[1] if isinstance(first[1], PlaneRows)
+                 else as_probability_array(first[1], "chunk 0 probabilities").shape[1])
     bar = None
     if progress:
         from tqdm.auto import tqdm

@@ -228,9 +228,15 @@ class PlaneBuffer:
         return np.take(columns, index, axis=1, out=out, mode="clip")
 
 
-def _grid_to_rows(probs: Any, labels: Any, valid: Any, logits: bool, ignore_index: int,
-                  order: str, buffer: PlaneBuffer | None) -> GridRows:
-    """:func:`grid_to_rows` of a numpy volume; F-ordered rows go into ``buffer`` if given."""
+class _KeptVoxels(NamedTuple):
+    columns: np.ndarray  # (K, V) class planes of the volume
+    voxels: np.ndarray  # (n,) int64 flat indices of the kept voxels, ascending
+    labels: np.ndarray | None  # (n,) their labels
+    everything: bool  # every voxel is kept
+
+
+def _kept_voxels(probs: Any, labels: Any, valid: Any, ignore_index: int) -> _KeptVoxels:
+    """The checked volume's class planes and the voxels :func:`grid_to_rows` keeps."""
     volume = _check_volume(probs, "probs")
     n_classes = volume.shape[0]
     grid_shape = volume.shape[1:]
@@ -262,24 +268,29 @@ def _grid_to_rows(probs: Any, labels: Any, valid: Any, logits: bool, ignore_inde
         index = np.arange(n_voxels, dtype=np.int64)
     else:
         index = np.flatnonzero(keep.reshape(-1)).astype(np.int64, copy=False)
+    kept_labels = None if label_array is None else label_array.reshape(-1)[index]
+    return _KeptVoxels(volume.reshape(n_classes, n_voxels), index, kept_labels, keep is None)
 
+
+def _grid_to_rows(probs: Any, labels: Any, valid: Any, logits: bool, ignore_index: int,
+                  order: str, buffer: PlaneBuffer | None) -> GridRows:
+    """:func:`grid_to_rows` of a numpy volume; F-ordered rows go into ``buffer`` if given."""
+    columns, index, kept_labels, everything = _kept_voxels(probs, labels, valid, ignore_index)
     # (K, V) -> (V, K) is a free view; fancy indexing on its first axis gathers the kept
     # voxels straight into a C-contiguous (n, K) block: one pass over the kept bytes.
-    columns = volume.reshape(n_classes, n_voxels)
     if order == "F" and not logits:
         # One gather per class plane, each reading the plane in order.
         if buffer is not None:
             rows = buffer.take(columns, index).T
         else:
-            rows = (np.take(columns, index, axis=1) if keep is not None
+            rows = (np.take(columns, index, axis=1) if not everything
                     else np.array(columns)).T
     else:
-        rows = columns.T[index] if keep is not None else np.ascontiguousarray(columns.T)
+        rows = columns.T[index] if not everything else np.ascontiguousarray(columns.T)
     if logits:
         rows = softmax(rows, axis=1)
         if order == "F":
             rows = np.asfortranarray(rows)
-    kept_labels = None if label_array is None else label_array.reshape(-1)[index]
     return GridRows(rows, kept_labels, index)
 
 

@@ -15,7 +15,15 @@ from typing import Any
 import numpy as np
 
 from hcp._array_api import device_of, foreign_namespace
-from hcp.occ.grid import PlaneBuffer, _grid_to_rows, grid_to_rows, rows_to_grid
+from hcp._plane_rows import PlaneRows
+from hcp.occ.grid import (
+    PlaneBuffer,
+    _grid_to_rows,
+    _kept_voxels,
+    _KeptVoxels,
+    grid_to_rows,
+    rows_to_grid,
+)
 from hcp.occ.sets import pack_sets, packed_dtype
 from hcp.streaming import fit_streaming
 
@@ -83,20 +91,33 @@ class _ScanRows:
                 labels = np.asarray(labels)
                 wanted = _labelled_with(labels, self.classes)
                 valid = wanted if valid is None else np.asarray(valid) & wanted
+            chunk: tuple[Any, Any]
             try:
-                if foreign_namespace(probs) is None and not self.logits and self.classes is None:
+                numpy_volume = foreign_namespace(probs) is None and not self.logits
+                if numpy_volume and np.asarray(probs).dtype == np.float16:
+                    # float16 rows stay in the volume's class planes: the stages read sums,
+                    # p_y and the few rows they score off the planes (hcp._plane_rows).
+                    kept = _kept_voxels(probs, labels, valid, self.ignore_index)
+                    chunk = (self._plane_rows(kept), kept.labels)
+                elif numpy_volume and self.classes is None:
                     # Every kept voxel: class planes gathered one at a time (F-ordered rows,
                     # which the stages read as they are) are the cheaper gather from a volume.
                     # A pass over a few classes' voxels gathers C-ordered rows, which its stage
                     # gathers from again.
                     rows = _grid_to_rows(probs, labels, valid, False, self.ignore_index, "F",
                                          self.buffer)
+                    chunk = (rows.rows, rows.labels)
                 else:
                     rows = grid_to_rows(probs, labels, valid, logits=self.logits,
                                         ignore_index=self.ignore_index)
+                    chunk = (rows.rows, rows.labels)
             except (ValueError, TypeError) as error:
                 raise type(error)(f"scan {index}: {error}") from None
-            yield rows.rows, rows.labels
+            yield chunk
+
+    def _plane_rows(self, kept: _KeptVoxels) -> PlaneRows:
+        buffer, columns, index = self.buffer, kept.columns, kept.voxels
+        return PlaneRows(columns, index, gather=lambda: buffer.take(columns, index).T)
 
 
 def _labelled_with(labels: np.ndarray, classes: np.ndarray) -> np.ndarray:

@@ -132,3 +132,46 @@ def test_label_lookup_equals_isin(dtype, classes):
     labels.reshape(-1)[:3] = [0, 5, 255]
     classes = np.array(classes, dtype=np.int64)
     np.testing.assert_array_equal(_labelled_with(labels, classes), np.isin(labels, classes))
+
+
+@pytest.mark.parametrize("make_model", MODELS)
+def test_fit_stream_ignores_bad_values_in_voxels_it_does_not_calibrate_on(make_model):
+    # float16 scans are checked off their class planes (hcp._plane_rows): a NaN, a negative
+    # value or a row of zeros in an ignored or invalid voxel must not matter, as in fit.
+    rng = np.random.default_rng(11)
+    scans = [random_scan(rng, s, dtype=np.float16) for s in [(9, 8, 4), (6, 6, 3)]]
+    for probs, labels, valid in scans:
+        ignored = np.flatnonzero((labels == 255).reshape(-1))
+        invalid = np.flatnonzero(~valid.reshape(-1))
+        flat = probs.reshape(probs.shape[0], -1)
+        flat[1, ignored[::2]] = np.nan
+        flat[2, ignored[1::2]] = -1.0
+        flat[:, invalid] = 0.0
+    rows = [grid_to_rows(p, y, v) for p, y, v in scans]
+    P = np.concatenate([r.rows for r in rows])
+    y = np.concatenate([r.labels for r in rows])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        streamed = fit_stream(make_model(), scans, max_candidates=10)
+        memory = make_model().fit(P, y)
+    assert streamed.to_json() == memory.to_json()
+
+
+@pytest.mark.parametrize("bad", [np.nan, -0.25, 0.0])
+def test_fit_stream_refuses_a_bad_calibration_voxel_like_the_rows_in_memory(bad):
+    from hcp._validation import check_probability_values
+
+    rng = np.random.default_rng(12)
+    scans = [random_scan(rng, s, dtype=np.float16) for s in [(9, 8, 4), (6, 6, 3)]]
+    probs, labels, valid = scans[1]
+    kept = np.flatnonzero(((labels != 255) & valid).reshape(-1))
+    probs.reshape(probs.shape[0], -1)[:, kept[7]] = 0.0
+    probs.reshape(probs.shape[0], -1)[3, kept[7]] = bad
+    with pytest.raises(ValueError) as expected:
+        check_probability_values(grid_to_rows(probs, labels, valid).rows,
+                                 "chunk 1 probabilities")
+    assert "row 7" in str(expected.value)
+    for make_model in MODELS:
+        with pytest.raises(ValueError) as got:
+            fit_stream(make_model(), scans)
+        assert str(got.value) == str(expected.value)
