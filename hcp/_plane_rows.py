@@ -73,7 +73,8 @@ def plane_row_sums(planes: np.ndarray) -> np.ndarray:
     for start in range(0, n_voxels, _PLANE_BLOCK):
         block = bits[:, start : start + _PLANE_BLOCK]
         work = widened[:, : block.shape[1]]
-        np.left_shift(block, 13, out=work, dtype=np.uint32)
+        work[...] = block  # widened by a plain cast, then shifted in place (faster than a
+        work <<= 13  # shift with a casting dtype, which numpy buffers)
         np.matmul(ones, work.view(np.float32), out=sums[start : start + _PLANE_BLOCK])
     sums *= _FLOAT16_SCALE
     return sums

@@ -208,8 +208,19 @@ class _GeometricStage(CalibrationStage):
         self.position = np.full(model.n_classes_, -1, dtype=np.int64)
         self.position[model.rare_classes_] = np.arange(self.n_groups)
 
+    def _rows(self, labels: np.ndarray) -> np.ndarray:
+        """The rows labelled with a rare class."""
+        rare = self.model.rare_classes_
+        if rare.shape[0] > 4:
+            return np.flatnonzero(self.position[labels] >= 0)
+        # a few comparisons beat a lookup that gathers through every label
+        wanted = labels == rare[0]
+        for y in rare[1:]:
+            wanted |= labels == y
+        return np.flatnonzero(wanted)
+
     def score_rows(self, probabilities, labels):
-        rows = np.flatnonzero(self.position[labels] >= 0)
+        rows = self._rows(labels)
         groups = self.position[labels[rows]]
         scores = self.model._geometric_scores_of_labels(probabilities[rows], labels[rows])
         return scores, groups, None
@@ -220,7 +231,7 @@ class _GeometricStage(CalibrationStage):
     def code_rows(self, probabilities, labels):
         if self.model.geometric_score != "lac" or probabilities.dtype != np.float16:
             return None
-        rows = np.flatnonzero(self.position[labels] >= 0)
+        rows = self._rows(labels)
         return float16_codes(probabilities[rows], labels[rows]), self.position[labels[rows]], None
 
     def score_rows_on_device(self, probabilities, labels, xp):
@@ -613,7 +624,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
             result = np.zeros(block.shape[0], dtype=bool)
             if unsure.size == 0:
                 return result
-            rows = block[unsure]
+            # every row unsure (a pass over the non-background voxels): no copy of the block
+            rows = block if unsure.size == block.shape[0] else block[unsure]
             if estimate is not None:
                 # A float32 score, off the float64 one by less than its band: rows outside
                 # the band are decided by it, the few inside it are scored exactly.
