@@ -210,10 +210,13 @@ def measure_volume(devices: list[str], repeats: int, shape=(20, 256, 256, 32),
 
     The model (HCP, KL gate; and CCCP) is fitted once on numpy rows; each timing is one
     ``predict_set`` over the volume's rows (a free ``(V, K)`` view of the volume) including,
-    for CUDA, the synchronisation that makes the result usable. Sets are compared with the
-    numpy path's element for element.
+    for CUDA, the synchronisation that makes the result usable. A CPU tensor takes the numpy
+    path by default; the device code (what a GPU runs) is also timed on it, at torch's default
+    thread count and at one thread. Sets are compared with the numpy path's element for
+    element.
     """
     import hcp
+    from hcp import _array_api
 
     k = shape[0]
     n_voxels = int(np.prod(shape[1:]))
@@ -253,17 +256,24 @@ def measure_volume(devices: list[str], repeats: int, shape=(20, 256, 256, 32),
 
             run()  # warm-up: kernels, the floors' first transfer
             default_threads = torch.get_num_threads()
-            settings = [(f"{name}_torch_{device}", default_threads)]
-            if device == "cpu" and default_threads > 1:
-                # torch's OpenMP threads stall when the cores are shared: the 1-thread row
-                # shows what the same call costs without that (the library never changes it).
-                settings.append((f"{name}_torch_{device}_1thread", 1))
-            for key, threads in settings:
+            # (key, torch threads, whether a CPU tensor may take the numpy path)
+            settings = [(f"{name}_torch_{device}", default_threads, True)]
+            if device == "cpu":
+                # CPU tensors take the numpy path (hcp._array_api.CPU_TENSORS_ON_HOST); the
+                # device code, which a GPU runs, is timed on them too. torch's OpenMP threads
+                # stall when the cores are shared: the 1-thread row shows what the device code
+                # costs without that (the library never changes the thread setting).
+                settings.append((f"{name}_torch_{device}_device", default_threads, False))
+                if default_threads > 1:
+                    settings.append((f"{name}_torch_{device}_device_1thread", 1, False))
+            for key, threads, on_host in settings:
                 torch.set_num_threads(threads)
+                _array_api.CPU_TENSORS_ON_HOST = on_host
                 try:
                     seconds, sets, _ = median_time(run, repeats)
                 finally:
                     torch.set_num_threads(default_threads)
+                    _array_api.CPU_TENSORS_ON_HOST = True
                 out["seconds"][key] = seconds
                 out["identical_sets"][key] = bool(np.array_equal(sets.cpu().numpy(), expected))
             out["torch_threads"] = default_threads
@@ -289,15 +299,18 @@ def report_volume(volume: dict) -> list[str]:
         base = volume["seconds"][f"{model}_numpy"]
         threads = volume.get("torch_threads", "default")
         where = "numpy" if rest == "numpy" else rest.replace("torch_", "torch, ").replace(
-            "_1thread", ", 1 thread")
-        if rest != "numpy" and not rest.endswith("_1thread") and "cpu" in rest:
+            "_device", ", device code").replace("_1thread", ", 1 thread")
+        if rest == "torch_cpu":
+            where += " (numpy path)"
+        elif rest != "numpy" and not rest.endswith("_1thread") and "cpu" in rest:
             where += f", {threads} threads (default)"
         same = "-" if rest == "numpy" else agreement(volume["identical_sets"].get(key))
         rows.append([model.upper(), where, f"{seconds:.3f}", f"{seconds / base:.2f}", same])
     lines = [
         "",
         f"**predict_set on one {shape} float32 volume** (`bench_core.py --device`; the same "
-        f"fitted model, numpy rows against a torch tensor, median of {volume['repeats']}):",
+        f"fitted model, numpy rows against a torch tensor; a CPU tensor takes the numpy path, "
+        f"the device code is timed on it too; median of {volume['repeats']}):",
         "",
         markdown_table(["model", "input", "seconds", "× numpy", "sets"], rows),
     ]

@@ -23,6 +23,10 @@ Exactness. The numpy path defines every decision; the device path reproduces it 
 
 The fitted state (thresholds, counts) stays numpy float64 on the host, so a model fitted on a
 GPU saves to the same JSON and predicts the same sets on numpy input.
+
+CPU tensors. A torch tensor of float16/32/64 on the CPU is read as a numpy array sharing its
+memory and takes the numpy path; results come back as tensors (see
+:data:`CPU_TENSORS_ON_HOST`).
 """
 
 from __future__ import annotations
@@ -92,6 +96,36 @@ def foreign_namespace(*arrays: Any) -> Any:
             continue
         return array_api_compat.array_namespace(value)
     return None
+
+
+#: CPU torch tensors of float16/32/64 take the numpy path, through a view of their memory,
+#: and results come back as tensors sharing numpy's memory. On a CPU the numpy path is the
+#: faster one and does not depend on torch's intra-op threads, whose per-operation barriers
+#: stall when another process holds a core (``benchmarks/bench_core.py --device cpu``: HCP
+#: ``predict_set`` on a 2M-voxel volume took 6.2 s at torch's default 2 threads beside a
+#: busy process, 0.36 s at 1 thread, 0.08 s through numpy). Tests set it to False to run the
+#: device code on CPU tensors.
+CPU_TENSORS_ON_HOST = True
+
+_HOST_TORCH_DTYPES = ("torch.float16", "torch.float32", "torch.float64")
+
+
+def host_view(array: Any) -> np.ndarray | None:
+    """A CPU torch tensor of a numpy float dtype as a numpy array sharing its memory, else
+    None (see :data:`CPU_TENSORS_ON_HOST`)."""
+    if not CPU_TENSORS_ON_HOST:
+        return None
+    import array_api_compat
+
+    if (not array_api_compat.is_torch_array(array) or array.device.type != "cpu"
+            or str(array.dtype) not in _HOST_TORCH_DTYPES):
+        return None
+    return array.detach().resolve_neg().numpy()
+
+
+def host_labels(labels: Any) -> Any:
+    """Labels to go with a :func:`host_view`: a tensor (on any device) as numpy."""
+    return to_numpy(labels) if foreign_namespace(labels) is not None else labels
 
 
 def device_of(array: Any) -> Any:

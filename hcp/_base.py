@@ -19,6 +19,8 @@ from hcp._array_api import (
     foreign_namespace,
     from_numpy,
     host_fallback,
+    host_labels,
+    host_view,
     numpy_dtype,
     to_numpy,
 )
@@ -75,19 +77,21 @@ class ConformalClassifierMixin(BaseEstimator):
                 f"This {type(self).__name__} instance is not fitted yet; call fit(X, y) first."
             )
 
-    def _fitted_probabilities(self, X: Any) -> tuple[np.ndarray, str]:
-        self._check_fitted()
-        probabilities, name = self._probabilities(X)
-        check_n_classes(probabilities, self.n_classes_, name)
-        return probabilities, name
-
     def _map_blocks(self, X: Any, builder_name: str, width: int | None) -> Any:
         """Apply a per-block function (built once per call) to validated row blocks."""
         self._check_fitted()
         raw, name = self._raw_probabilities(X)
         xp = foreign_namespace(raw)
         if xp is not None:
-            return self._map_on_device(raw, name, builder_name, xp)
+            host = host_view(raw)
+            if host is None:
+                return self._map_on_device(raw, name, builder_name, xp)
+            # a CPU tensor: the numpy path on its memory, the sets as a tensor (no copy)
+            return xp.asarray(self._map_blocks_on_host(host, name, builder_name, width))
+        return self._map_blocks_on_host(raw, name, builder_name, width)
+
+    def _map_blocks_on_host(self, raw: Any, name: str, builder_name: str,
+                            width: int | None) -> np.ndarray:
         probabilities = as_probability_array(raw, name)
         check_n_classes(probabilities, self.n_classes_, name)
         build = getattr(self, builder_name)(probabilities.dtype)
@@ -131,7 +135,10 @@ class ConformalClassifierMixin(BaseEstimator):
         raw, name = self._raw_probabilities(X)
         xp = foreign_namespace(raw)
         if xp is not None:
-            return self._fit_on_device(raw, y, name, xp)
+            host = host_view(raw)
+            if host is None:
+                return self._fit_on_device(raw, y, name, xp)
+            raw, y = host, host_labels(y)
         probabilities = as_probability_array(raw, name)
         labels = self._label_indices(y, probabilities.shape[1], probabilities.shape[0])
         self._start_fit(probabilities.shape[1])
@@ -153,14 +160,17 @@ class ConformalClassifierMixin(BaseEstimator):
         self._check_fitted()
         raw, name = self._raw_probabilities(X)
         xp = foreign_namespace(raw)
-        if xp is not None:
+        host = None if xp is None else host_view(raw)
+        if xp is not None and host is None:
             probabilities = self._device_input(raw, name, xp)
             check_device_values(probabilities, xp, name)
             classes = from_numpy(self.classes_, xp, device_of(probabilities))
             return xp.take(classes, xp.argmax(probabilities, axis=1))
-        probabilities, name = self._fitted_probabilities(X)
+        probabilities = as_probability_array(raw if host is None else host, name)
+        check_n_classes(probabilities, self.n_classes_, name)
         check_probability_values(probabilities, name)
-        return self.classes_[np.argmax(probabilities, axis=1)]
+        predicted = self.classes_[np.argmax(probabilities, axis=1)]
+        return predicted if xp is None else xp.asarray(predicted)
 
     # -- Array API inputs (torch tensors on any device, …): see hcp._array_api --------------
     def _device_input(self, raw: Any, name: str, xp: Any) -> Any:

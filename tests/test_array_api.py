@@ -16,6 +16,15 @@ N_CLASSES = 6
 RARE = [4, 5]
 
 
+@pytest.fixture(autouse=True)
+def device_code_on_cpu_tensors(monkeypatch):
+    """These tests run the device code on CPU tensors (by default those take the numpy path,
+    see hcp._array_api.CPU_TENSORS_ON_HOST; the tests of that route say so)."""
+    from hcp import _array_api
+
+    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", False)
+
+
 def _data(n: int, seed: int, dtype=np.float32):
     """Softmax-like rows with a dominant empty class and two rare classes."""
     rng = np.random.default_rng(seed)
@@ -296,3 +305,56 @@ def test_score_functions_follow_the_input_namespace(namespace):
         got = function(convert(P), *(convert(a) for a in args), **kwargs)
         assert type(got) is type(convert(P))
         np.testing.assert_array_equal(_host(got), expected)
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+def test_cpu_tensors_take_the_numpy_path_and_give_tensors(name, dtype, monkeypatch):
+    from hcp import _array_api
+    from hcp._base import ConformalClassifierMixin
+
+    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", True)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a CPU tensor went through the device code")
+
+    monkeypatch.setattr(ConformalClassifierMixin, "_map_on_device", refuse)
+    monkeypatch.setattr(ConformalClassifierMixin, "_fit_on_device", refuse)
+    p, y = _data(3000, seed=21, dtype=dtype)
+    reference = ESTIMATORS[name]().fit(p[:2000], y[:2000])
+    model = ESTIMATORS[name]().fit(_torch(p[:2000]), torch.from_numpy(y[:2000]))
+    assert model.to_json() == reference.to_json()
+    tensor = _torch(p[2000:])
+    sets = model.predict_set(tensor)
+    assert isinstance(sets, torch.Tensor) and sets.dtype == torch.bool
+    np.testing.assert_array_equal(sets.numpy(), reference.predict_set(p[2000:]))
+    predicted = model.predict(tensor)
+    assert isinstance(predicted, torch.Tensor)
+    np.testing.assert_array_equal(predicted.numpy(), reference.predict(p[2000:]))
+    if hasattr(model, "predict_occupied"):
+        occupied = model.predict_occupied(tensor)
+        assert isinstance(occupied, torch.Tensor)
+        np.testing.assert_array_equal(occupied.numpy(), reference.predict_occupied(p[2000:]))
+    # a tensor that needs its gradient, and a non-contiguous view, read the same way
+    np.testing.assert_array_equal(
+        model.predict_set(tensor.clone().requires_grad_(dtype != np.float16)).numpy(),
+        sets.numpy())
+    wide = torch.cat([tensor, tensor], dim=1)[:, :N_CLASSES]
+    np.testing.assert_array_equal(model.predict_set(wide).numpy(), sets.numpy())
+
+
+def test_cpu_tensors_on_the_numpy_path_are_refused_like_numpy(monkeypatch):
+    from hcp import _array_api
+
+    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", True)
+    p, y = _data(500, seed=22)
+    model = hcp.ClassConditionalConformalClassifier(alpha=0.1).fit(p, y)
+    bad = p.copy()
+    bad[7, 2] = np.nan
+    with pytest.raises(ValueError) as expected:
+        model.predict_set(bad)
+    with pytest.raises(ValueError) as got:
+        model.predict_set(_torch(bad))
+    assert str(got.value) == str(expected.value)
+    with pytest.raises(ValueError, match="classes"):
+        model.predict_set(_torch(p[:, :4]))
