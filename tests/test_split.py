@@ -156,3 +156,27 @@ def test_predict_checks_class_count():
     model = SplitConformalClassifier().fit(p, y)
     with pytest.raises(ValueError, match="has 2 classes"):
         model.predict_set(np.array([[0.5, 0.5]]))
+
+
+def test_each_method_calls_predict_proba_once():
+    class Counting:
+        classes_ = np.array(["no", "yes"])
+
+        def __init__(self):
+            self.calls = 0
+
+        def predict_proba(self, X):
+            self.calls += 1
+            X = np.asarray(X, dtype=float)
+            return np.column_stack([1 - X[:, 0], X[:, 0]])
+
+    rng = np.random.default_rng(5)
+    X = rng.uniform(size=(200, 1))
+    y = np.where(rng.uniform(size=200) < X[:, 0], "yes", "no")
+    base = Counting()
+    model = SplitConformalClassifier(base, alpha=0.2).fit(X, y)
+    for method in (model.predict_set, model.predict):
+        before = base.calls
+        method(X)
+        assert base.calls == before + 1
+    assert base.calls == 3  # fit, predict_set, predict
