@@ -460,7 +460,10 @@ def _scan_rows(load: Callable, item: Any, index: int, n_classes: int, grid_shape
                          f"{(n_classes, *grid_shape)} like the first scan")
     valid = scan[2] if len(scan) == 3 else None
     try:
-        rows = grid_to_rows(volume, scan[1], valid, logits=logits, ignore_index=ignore_index)
+        # One gather per class plane (F-ordered rows, which every stage reads as they are)
+        # moves fewer bytes than gathering whole rows out of the volume.
+        rows = grid_to_rows(volume, scan[1], valid, logits=logits, ignore_index=ignore_index,
+                            order="C" if logits else "F")
     except (ValueError, TypeError) as error:
         raise type(error)(f"scan {index}: {error}") from None
     assert rows.labels is not None  # labels were given
