@@ -16,6 +16,10 @@ values, so the first pass histograms the float16 bit pattern of ``p_y`` per grou
 only scores rows of the rare classes; the first pass collects their float64 scores while there
 are at most ``max_candidates`` of them, and falls back to the radix passes above that. So for
 float16 input SCP and CCCP read the data once and HCP twice; for float32, 2 and 3 times.
+
+A chunk may also be a :class:`hcp._plane_rows.PlaneRows` (what :func:`hcp.occ.fit_stream`
+makes of a float16 scan): its rows are checked and coded straight off the scan's class planes,
+and gathered only for the stages and passes that score them.
 """
 
 from __future__ import annotations
