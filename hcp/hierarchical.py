@@ -29,6 +29,7 @@ from hcp._array_api import (
 from hcp._base import ConformalClassifierMixin
 from hcp._sets import FloorComparison, RowFill, lac_floors
 from hcp._validation import (
+    BLAS_BLOCK_ROWS,
     SUM_TOLERANCE,
     check_alpha,
     check_class_alpha,
@@ -168,6 +169,17 @@ class _Float32KL:
         self.band = 1024.0 * first_order
 
     def __call__(self, rows: np.ndarray) -> np.ndarray:
+        # Blocks of at most BLAS_BLOCK_ROWS rows: a larger matrix-vector product may start
+        # BLAS threads, which cost milliseconds per call (far more on shared cores).
+        if rows.shape[0] <= BLAS_BLOCK_ROWS:
+            return self._estimate(rows)
+        out = np.empty(rows.shape[0], dtype=np.float32)
+        for start in range(0, rows.shape[0], BLAS_BLOCK_ROWS):
+            out[start : start + BLAS_BLOCK_ROWS] = self._estimate(
+                rows[start : start + BLAS_BLOCK_ROWS])
+        return out
+
+    def _estimate(self, rows: np.ndarray) -> np.ndarray:
         if rows.dtype == np.float16:
             # (bits << 13) read as float32 is the float16 value times 2^-112, exactly
             # (subnormals included; the sign bit is dropped, so -0 reads as +0): several times
@@ -188,6 +200,7 @@ class _GeometricStage(CalibrationStage):
     """Algorithm 1, lines 2-5: q_o^y on the geometric scores of rows labelled y, y in Y_r."""
 
     collect_first = True  # rare-class rows: a few per 10^4 voxels
+    codes_plane_rows = scores_plane_rows = True  # both index the rare-class rows
 
     def __init__(self, model: HierarchicalConformalClassifier):
         self.model = model
@@ -195,8 +208,19 @@ class _GeometricStage(CalibrationStage):
         self.position = np.full(model.n_classes_, -1, dtype=np.int64)
         self.position[model.rare_classes_] = np.arange(self.n_groups)
 
+    def _rows(self, labels: np.ndarray) -> np.ndarray:
+        """The rows labelled with a rare class."""
+        rare = self.model.rare_classes_
+        if rare.shape[0] > 4:
+            return np.flatnonzero(self.position[labels] >= 0)
+        # a few comparisons beat a lookup that gathers through every label
+        wanted = labels == rare[0]
+        for y in rare[1:]:
+            wanted |= labels == y
+        return np.flatnonzero(wanted)
+
     def score_rows(self, probabilities, labels):
-        rows = np.flatnonzero(self.position[labels] >= 0)
+        rows = self._rows(labels)
         groups = self.position[labels[rows]]
         scores = self.model._geometric_scores_of_labels(probabilities[rows], labels[rows])
         return scores, groups, None
@@ -207,7 +231,7 @@ class _GeometricStage(CalibrationStage):
     def code_rows(self, probabilities, labels):
         if self.model.geometric_score != "lac" or probabilities.dtype != np.float16:
             return None
-        rows = np.flatnonzero(self.position[labels] >= 0)
+        rows = self._rows(labels)
         return float16_codes(probabilities[rows], labels[rows]), self.position[labels[rows]], None
 
     def score_rows_on_device(self, probabilities, labels, xp):
@@ -236,6 +260,8 @@ class _GeometricStage(CalibrationStage):
 
 class _SemanticStage(CalibrationStage):
     """Algorithm 1, lines 6-16: α_o^y of non-rare classes, α_s^y, and q_s^y on occupied rows."""
+
+    codes_plane_rows = scores_plane_rows = True  # both index the non-background rows
 
     def __init__(self, model: HierarchicalConformalClassifier):
         self.model = model
@@ -598,7 +624,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
             result = np.zeros(block.shape[0], dtype=bool)
             if unsure.size == 0:
                 return result
-            rows = block[unsure]
+            # every row unsure (a pass over the non-background voxels): no copy of the block
+            rows = block if unsure.size == block.shape[0] else block[unsure]
             if estimate is not None:
                 # A float32 score, off the float64 one by less than its band: rows outside
                 # the band are decided by it, the few inside it are scored exactly.
