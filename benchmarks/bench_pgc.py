@@ -347,9 +347,13 @@ def run(device: torch.device, quick: bool, repeats: int, threads: list[int]
     batch_mean = torch.stack([frame[0] for frame in frames]).to(device)
     batch_sigma = torch.stack([frame[1] for frame in frames]).to(device)
     with torch_threads(threads[0]):
+        # The batch has not run before (its buffers are new): it gets a warm-up of its own,
+        # and as many repeats as the idle rows, since its goal (no worse per frame) is a ratio
+        # near 1 that 3 noisy repeats cannot settle.
+        probabilistic_voxel_grid(batch_mean, batch_sigma, *arguments)
         batch = interleaved_medians(
             {"batch": lambda: probabilistic_voxel_grid(batch_mean, batch_sigma, *arguments),
-             "single": pgc}, few, sync, warm_up=False)
+             "single": pgc}, repeats, sync, warm_up=False)
     batch["frames"] = 6
     measured["batch"] = batch
 
@@ -466,8 +470,8 @@ def report(result: dict) -> str:
         f"{', halved: --quick' if args['quick'] else ''}) into a {grid} grid at "
         f"{result['voxel_size']} m, σ̂ 0.05–2 m: {int(first['crossings']):,} ray–voxel "
         f"crossings. Torch CPU threads: {threads[0]} (torch's default here) and 1; medians of "
-        f"{args['repeats']} interleaved repeats after a warm-up (the loaded and batch rows: "
-        f"at most 3, without a warm-up of their own). The floor is one `ndtr` over the "
+        f"{args['repeats']} interleaved repeats after a warm-up (the loaded row: "
+        f"at most 3, without a warm-up of its own). The floor is one `ndtr` over the "
         f"crossings plus one `index_add_`; the erfc floor uses `erfc` instead of `ndtr`. "
         f"PGC: the default options (`backend='auto'`, which ran the **{backend}** "
         f"traversal on the CPU here)"

@@ -143,6 +143,8 @@ def _flags() -> tuple[str, ...]:
             torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")):
         return (*_FLAGS, "-mavx2", "-mfma")
     return _FLAGS
+
+
 _KINDS = {
     (torch.float32, torch.float32): "hcp_pgc_traverse_f32_f32",
     (torch.float32, torch.float64): "hcp_pgc_traverse_f32_f64",
