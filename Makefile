@@ -59,7 +59,7 @@ wheel-check: $(STAMP)
 	bash .ci/wheel_check.sh
 
 # Every benchmark (core, stream, dask, pgc, demo), then benchmarks/RESULTS.md; exits non-zero
-# if any failed (its error is in RESULTS.md). About 15 minutes on an idle 2-core machine.
+# if any failed (its error is in RESULTS.md). About 4 minutes on an idle 2-core AMD EPYC, 10 on a 2-core 2 GHz Xeon.
 bench: $(PEERS)
 	$(PY) -m benchmarks
 
