@@ -123,9 +123,9 @@ def host_view(array: Any) -> np.ndarray | None:
     return array.detach().resolve_neg().numpy()
 
 
-def host_labels(labels: Any) -> Any:
-    """Labels to go with a :func:`host_view`: a tensor (on any device) as numpy."""
-    return to_numpy(labels) if foreign_namespace(labels) is not None else labels
+def as_host(value: Any) -> Any:
+    """An Array API array (a tensor on any device) as numpy; anything else as it is."""
+    return to_numpy(value) if foreign_namespace(value) is not None else value
 
 
 def device_of(array: Any) -> Any:
@@ -329,12 +329,8 @@ def on_host(function, probabilities: Any, *args: Any, **kwargs: Any) -> Any:
     """``function`` (a numpy score) of a device array, computed on the host with the numpy
     code — so its values are numpy's exactly — and returned on the input's device."""
     xp, device = foreign_namespace(probabilities), device_of(probabilities)
-
-    def host(value: Any) -> Any:
-        return to_numpy(value) if foreign_namespace(value) is not None else value
-
-    result = function(to_numpy(probabilities), *map(host, args),
-                      **{key: host(value) for key, value in kwargs.items()})
+    result = function(to_numpy(probabilities), *map(as_host, args),
+                      **{key: as_host(value) for key, value in kwargs.items()})
     return from_numpy(result, xp, device)
 
 

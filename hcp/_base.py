@@ -10,6 +10,7 @@ from sklearn.exceptions import NotFittedError
 
 from hcp import persistence
 from hcp._array_api import (
+    as_host,
     block_rows_for,
     check_device_values,
     contiguous,
@@ -19,10 +20,8 @@ from hcp._array_api import (
     foreign_namespace,
     from_numpy,
     host_fallback,
-    host_labels,
     host_view,
     numpy_dtype,
-    to_numpy,
 )
 from hcp._validation import (
     as_probability_array,
@@ -138,7 +137,7 @@ class ConformalClassifierMixin(BaseEstimator):
             host = host_view(raw)
             if host is None:
                 return self._fit_on_device(raw, y, name, xp)
-            raw, y = host, host_labels(y)
+            raw, y = host, as_host(y)
         probabilities = as_probability_array(raw, name)
         labels = self._label_indices(y, probabilities.shape[1], probabilities.shape[0])
         self._start_fit(probabilities.shape[1])
@@ -190,7 +189,7 @@ class ConformalClassifierMixin(BaseEstimator):
         if self.estimator is None:
             labels = device_labels(y, n_classes, n_rows, xp, device)
         else:
-            host_y = to_numpy(y) if foreign_namespace(y) is not None else y
+            host_y = as_host(y)
             labels = from_numpy(self._label_indices(host_y, n_classes, n_rows), xp, device)
         self._start_fit(n_classes)
         self.n_calibration_ = int(n_rows)

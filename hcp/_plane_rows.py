@@ -12,7 +12,7 @@ from the planes:
   negative or non-finite value, sends the rows through the ordinary check, which raises the
   same error as an in-memory ``fit``;
 * :meth:`PlaneRows.label_codes` — one gather of ``p_y`` per row;
-* ``rows[index]`` — the ``(m, K)`` rows of some kept voxels (C order);
+* ``rows[index]`` — the ``(m, K)`` rows of some kept voxels (one gather per class plane);
 * :meth:`PlaneRows.materialize` — all rows, for stages that score every row.
 
 Only float16 planes are kept this way (the storage the docs recommend); the bit-pattern row
@@ -25,20 +25,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from hcp._validation import (
-    BLAS_BLOCK_ROWS,
-    SUM_TOLERANCE,
-    check_probability_values,
-)
+from hcp._validation import SUM_TOLERANCE, _float16_row_sums, check_probability_values
 
 __all__ = ["PlaneRows", "plane_row_sums"]
-
-_FLOAT16_SCALE = np.float32(2.0**112)
-
-#: Voxels per block of :func:`plane_row_sums`: ``K`` planes of this many voxels (20 x 16384 x 4
-#: bytes = 1.3 MB for SemanticKITTI's classes) stay in cache between the widening and the sum,
-#: and the product stays on the calling thread (see :data:`hcp._validation.BLAS_BLOCK_ROWS`).
-_PLANE_BLOCK = BLAS_BLOCK_ROWS
 
 #: Below this fraction of kept voxels the kept rows are gathered and checked instead: summing
 #: every voxel of the planes then reads more than gathering the few kept ones.
@@ -48,11 +37,10 @@ _DENSE_FRACTION = 1.0 / 3.0
 def plane_row_sums(planes: np.ndarray) -> np.ndarray:
     """Float32 sums over the class axis of ``(K, V)`` float16 planes, one per voxel.
 
-    Each value is widened exactly through its bit pattern (``bits << 13`` read as float32 is the
-    float16 value times 2^-112, subnormals included) and the planes are summed by a BLAS product
-    in blocks of :data:`_PLANE_BLOCK` voxels. A voxel with a negative entry (the sign bit lands
-    in the exponent) or a NaN or infinite one (exponent 31) sums to at least 2^16: far off 1,
-    so every such voxel fails a row-sum check.
+    The sums of :func:`hcp._validation._float16_row_sums` over the voxels (each value widened
+    exactly through its bit pattern, summed by BLAS in blocks). A voxel with a negative entry
+    or a NaN or infinite one sums to at least 2^16: far off 1, so every such voxel fails a
+    row-sum check.
 
     Examples
     --------
@@ -65,19 +53,8 @@ def plane_row_sums(planes: np.ndarray) -> np.ndarray:
     if planes.dtype != np.float16 or planes.ndim != 2:
         raise TypeError(f"planes: expected a (K, V) float16 array, got {planes.dtype} "
                         f"of shape {planes.shape}")
-    n_classes, n_voxels = planes.shape
-    bits = planes.view(np.uint16)
-    ones = np.ones(n_classes, dtype=np.float32)
-    sums = np.empty(n_voxels, dtype=np.float32)
-    widened = np.empty((n_classes, min(_PLANE_BLOCK, n_voxels)), dtype=np.uint32)
-    for start in range(0, n_voxels, _PLANE_BLOCK):
-        block = bits[:, start : start + _PLANE_BLOCK]
-        work = widened[:, : block.shape[1]]
-        work[...] = block  # widened by a plain cast, then shifted in place (faster than a
-        work <<= 13  # shift with a casting dtype, which numpy buffers)
-        np.matmul(ones, work.view(np.float32), out=sums[start : start + _PLANE_BLOCK])
-    sums *= _FLOAT16_SCALE
-    return sums
+    # the validation's own widening and BLAS sum, over the voxels as F-ordered rows
+    return _float16_row_sums(planes.view(np.uint16).T)
 
 
 class PlaneRows:

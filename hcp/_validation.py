@@ -50,21 +50,30 @@ def _row_sums(array: np.ndarray) -> np.ndarray:
 
 _FLOAT16_FINITE_MAX_BITS = 0x7BFF  # bit pattern of the largest finite float16 (65504)
 _FLOAT16_SCALE = np.float32(2.0**112)
-_SUM_BLOCK_ROWS = BLAS_BLOCK_ROWS
 
 
 def _float16_row_sums(bits: np.ndarray) -> np.ndarray:
-    """Row sums (float32) of non-negative finite float16 rows given as their bit patterns.
+    """Row sums (float32) of float16 rows given as their bit patterns.
 
-    ``(bits & 0x7fff) << 13`` read as float32 is the float16 value times 2^-112 exactly
-    (subnormals included); a BLAS product with a ones vector sums it — several times faster
-    than numpy's float16 reductions, which convert element by element."""
-    ones = np.ones(bits.shape[1], dtype=np.float32)
-    sums = np.empty(bits.shape[0], dtype=np.float32)
-    for start in range(0, bits.shape[0], _SUM_BLOCK_ROWS):
-        block = bits[start : start + _SUM_BLOCK_ROWS].astype(np.uint32)
-        block <<= 13
-        sums[start : start + _SUM_BLOCK_ROWS] = block.view(np.float32) @ ones
+    ``bits << 13`` read as float32 is the float16 value times 2^-112 exactly (subnormals
+    included); a BLAS product with a ones vector sums it, in blocks of :data:`BLAS_BLOCK_ROWS`
+    rows — several times faster than numpy's float16 reductions, which convert element by
+    element. The sums are exact for non-negative finite rows; a row with a negative entry (the
+    sign bit lands in the exponent) or a NaN or infinite one (exponent 31) sums to at least
+    2^16, so it fails every row-sum check."""
+    n_rows, n_columns = bits.shape
+    ones = np.ones(n_columns, dtype=np.float32)
+    sums = np.empty(n_rows, dtype=np.float32)
+    # one widened block, reused, in the rows' own layout (F for the class planes of a scan)
+    shape = (min(BLAS_BLOCK_ROWS, n_rows), n_columns)
+    f_ordered = bits.flags.f_contiguous and not bits.flags.c_contiguous
+    widened = np.empty(shape, dtype=np.uint32, order="F" if f_ordered else "C")
+    for start in range(0, n_rows, BLAS_BLOCK_ROWS):
+        block = bits[start : start + BLAS_BLOCK_ROWS]
+        work = widened[: block.shape[0]]
+        work[...] = block  # a plain cast, then the shift in place
+        work <<= 13
+        np.matmul(work.view(np.float32), ones, out=sums[start : start + BLAS_BLOCK_ROWS])
     sums *= _FLOAT16_SCALE
     return sums
 

@@ -9,7 +9,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from hcp._array_api import device_labels, device_of, foreign_namespace, take_labels, to_numpy
+from hcp._array_api import (
+    as_host,
+    device_labels,
+    device_of,
+    foreign_namespace,
+    take_labels,
+    to_numpy,
+)
 from hcp._validation import check_class_alpha, check_labels, check_probabilities, check_sets
 from hcp.scores import background_mask
 
@@ -46,11 +53,6 @@ def _ratio_or_nan(hits: Any, support: Any, xp: Any) -> Any:
     support = xp.astype(support, xp.float64)
     safe = xp.where(support > 0, support, xp.ones_like(support))
     return xp.where(support > 0, xp.astype(hits, xp.float64) / safe, xp.nan)
-
-
-def _on_host(value: Any) -> Any:
-    """Device arrays to numpy (for the table-valued metrics, computed on the host)."""
-    return to_numpy(value) if foreign_namespace(value) is not None else value
 
 
 def _covered_on_device(sets: Any, y: Any, xp: Any) -> tuple[Any, Any, Any]:
@@ -236,7 +238,7 @@ def expected_calibration_error(probabilities: Any, y: Any, n_bins: int = 15) -> 
     >>> expected_calibration_error([[0.9, 0.1], [0.6, 0.4]], [0, 1], n_bins=10)
     0.35
     """
-    probabilities, y = _on_host(probabilities), _on_host(y)
+    probabilities, y = as_host(probabilities), as_host(y)
     p = check_probabilities(probabilities)
     labels = check_labels(y, p.shape[1], p.shape[0], name="y")
     confidence_bins(np.empty(0), n_bins)  # n_bins is checked even when there are no rows
@@ -273,7 +275,7 @@ def report(
     >>> round(table.attrs["average_set_size"], 3)
     1.0
     """
-    sets, y, occupied = _on_host(sets), _on_host(y), _on_host(occupied)
+    sets, y, occupied = as_host(sets), as_host(y), as_host(occupied)
     sets = check_sets(sets)
     k = sets.shape[1]
     labels = check_labels(y, k, sets.shape[0], name="y")

@@ -20,6 +20,18 @@ def random_scan(rng, shape, k=6, dtype=np.float32):
     return probs, labels, valid
 
 
+def fit_streamed_and_in_memory(make_model, scans, max_candidates):
+    """The model fit_stream calibrates on the scans, and the one fit calibrates on their rows."""
+    rows = [grid_to_rows(p, y, v) for p, y, v in scans]
+    P = np.concatenate([r.rows for r in rows])
+    y = np.concatenate([r.labels for r in rows])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        streamed = fit_stream(make_model(), scans, max_candidates=max_candidates)
+        memory = make_model().fit(P, y)
+    return streamed, memory, y
+
+
 MODELS = [
     lambda: hcp.SplitConformalClassifier(alpha=0.1),
     lambda: hcp.ClassConditionalConformalClassifier(alpha=0.1),
@@ -34,13 +46,7 @@ def test_fit_stream_equals_in_memory_fit(make_model, dtype):
     rng = np.random.default_rng(0)
     shapes = [(8, 8, 4), (5, 9, 3), (12, 6, 2), (3, 3, 3)]  # uneven scans
     scans = [random_scan(rng, s, dtype=dtype) for s in shapes]
-    rows = [grid_to_rows(p, y, v) for p, y, v in scans]
-    P = np.concatenate([r.rows for r in rows])
-    y = np.concatenate([r.labels for r in rows])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        streamed = fit_stream(make_model(), scans, max_candidates=10)
-        memory = make_model().fit(P, y)
+    streamed, memory, y = fit_streamed_and_in_memory(make_model, scans, 10)
     assert streamed.n_calibration_ == memory.n_calibration_ == len(y)
     for name in ("threshold_", "thresholds_", "occupied_thresholds_", "semantic_thresholds_"):
         if hasattr(memory, name):
@@ -110,13 +116,7 @@ def test_fit_stream_scores_f_ordered_scan_rows_like_the_rows_in_memory(make_mode
     # score, of any kind and dtype, must be that of the C-ordered rows fit sees.
     rng = np.random.default_rng(7)
     scans = [random_scan(rng, s, dtype=dtype) for s in [(9, 7, 4), (4, 4, 2), (10, 8, 3)]]
-    rows = [grid_to_rows(p, y, v) for p, y, v in scans]
-    P = np.concatenate([r.rows for r in rows])
-    y = np.concatenate([r.labels for r in rows])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        streamed = fit_stream(make_model(), scans, max_candidates=7)
-        memory = make_model().fit(P, y)
+    streamed, memory, _ = fit_streamed_and_in_memory(make_model, scans, 7)
     assert streamed.to_json() == memory.to_json()
 
 
@@ -147,13 +147,7 @@ def test_fit_stream_ignores_bad_values_in_voxels_it_does_not_calibrate_on(make_m
         flat[1, ignored[::2]] = np.nan
         flat[2, ignored[1::2]] = -1.0
         flat[:, invalid] = 0.0
-    rows = [grid_to_rows(p, y, v) for p, y, v in scans]
-    P = np.concatenate([r.rows for r in rows])
-    y = np.concatenate([r.labels for r in rows])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        streamed = fit_stream(make_model(), scans, max_candidates=10)
-        memory = make_model().fit(P, y)
+    streamed, memory, _ = fit_streamed_and_in_memory(make_model, scans, 10)
     assert streamed.to_json() == memory.to_json()
 
 
