@@ -563,8 +563,9 @@ def _plan(
         source=source.view(_OTHER, 3 * n_rays),
         index_table=index_table.view(_N_INDEX_FIELDS, 3 * n_rays),
         pieces_per_row=pieces,
-        # the fused kernel's lean plan gets it from the kernel, with the pieces' rows
-        first_slot=pieces.cumsum(0).sub_(pieces).mul_(_PIECE) if full else pieces,
+        # the lean plan's is filled by the fused kernel, with the pieces' rows (see _plans)
+        first_slot=(pieces.cumsum(0).sub_(pieces).mul_(_PIECE) if full
+                    else torch.empty(pieces.shape, dtype=torch.int64, device=pieces.device)),
         erfc_scale=erfc_scale,
         erfc_offset=erfc_offset,
         first_index=first_index,
@@ -759,7 +760,6 @@ def _plans(settings: _Settings, mean: Tensor, sigma: Tensor
             piece_rows = torch.repeat_interleave(rays.pieces_per_row, output_size=n_pieces)
         else:
             piece_rows = torch.empty(n_pieces, dtype=torch.int32)
-            rays.first_slot = torch.empty(rays.pieces_per_row.shape, dtype=torch.int64)
             settings.kernel.pieces(rays.pieces_per_row, _PIECE, rays.first_slot, piece_rows)
         yield rays, _Pieces(piece_rows), n_pieces
 
