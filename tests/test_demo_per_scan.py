@@ -135,6 +135,11 @@ def test_risk_summary_schema_is_json_ready_and_finite(section):
         assert voxel["fitted_occupied_alpha"] == TARGET and voxel["fitted_gate_scan_risk"] is None
         assert risk["fitted_gate_scan_risk"] <= TARGET
         assert risk["min_alpha"] <= risk["fitted_gate_scan_risk"]
+        c = entry["class_index"]
+        assert voxel["model_statement"] == (f"class {c}: P(gate flags a voxel of class y) >= "
+                                            "0.9 (voxel quantile of the gate)")
+        assert risk["model_statement"].startswith(
+            f"class {c}: on a new scan exchangeable with the 16 calibration scans")
         assert 0 <= risk["fitted_occupied_alpha"] <= 1
     assert list(table.columns) == ["model", "class", "class_index", "method", "scan",
                                    "scan_position", "class_voxels", "missed_voxels",
@@ -333,6 +338,9 @@ def test_bad_inputs_are_value_errors(rows_and_offsets):
 def test_plot_writes_a_png(section, tmp_path):
     path = plot_risk_per_scan(section.table, tmp_path / "fig" / "risk_per_scan.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    two = pd.concat([section.table, section.table.assign(model="other")])
+    with pytest.raises(ValueError, match="table: rows of several models"):
+        plot_risk_per_scan(two, tmp_path / "x.png")
     with pytest.raises(ValueError, match="table: missing columns"):
         plot_risk_per_scan(section.table.drop(columns="target"), tmp_path / "x.png")
 
@@ -422,7 +430,7 @@ def test_a_tree_the_estimator_refuses_is_reported(rows_and_offsets):
     assert set(table["method"]) == {"HCP"}
 
 
-def test_no_rare_class_in_calibration():
+def test_no_rare_class_in_calibration(tmp_path):
     rows, offsets, _ = synthetic_rows(seed=3)
     cal_y = rows.calibration_labels.copy()
     cal_y[np.isin(cal_y, RARE)] = 0
@@ -432,6 +440,7 @@ def test_no_rare_class_in_calibration():
     assert table.empty and list(table.columns)[:4] == ["model", "class", "class_index", "method"]
     assert {risk["classes"][n][key]["status"] for n in ("person", "bicyclist")
             for key in METHODS} == {"absent_from_calibration"}
+    assert plot_risk_per_scan(table, tmp_path / "none.png").stat().st_size > 0
     summary, nodes = tree_section(changed, targets(changed), RARE)
     json.dumps(summary, allow_nan=False)
     assert summary["status"] == "refused" and "no rare class" in summary["message"]

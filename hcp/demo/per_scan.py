@@ -237,9 +237,20 @@ def _distribution(rates: np.ndarray, target: float) -> dict:
 def _empty_method(status: str, message: str | None) -> dict:
     return {"status": status, "message": message, "threshold": None,
             "fitted_occupied_alpha": None, "fitted_gate_scan_risk": None,
-            "fitted_gate_scan_empirical_risk": None, "min_alpha": None,
+            "fitted_gate_scan_empirical_risk": None, "min_alpha": None, "model_statement": None,
             "pooled_miss_rate": None, "all_scans": _distribution(np.zeros(0), 0.0),
             "scans_with_class": _distribution(np.zeros(0), 0.0)}
+
+
+def _gate_statement(model: HierarchicalConformalClassifier, target_class: int) -> str | None:
+    """The fitted model's own statement about its gate and ``target_class``
+    (:meth:`~hcp.HierarchicalConformalClassifier.guarantees`)."""
+    statements = model.guarantees()
+    head = f"class {target_class}: "
+    for statement in statements["scan"] + statements["voxel"]:
+        if statement.startswith(head) and "gate" in statement and "in set" not in statement:
+            return statement
+    return None
 
 
 def _fit(model: HierarchicalConformalClassifier, probabilities, labels, notes: list[str],
@@ -314,6 +325,7 @@ def risk_section(rows: Any, alpha: Any, rare_classes: Sequence[int],
                      "status": "ok" | "absent_from_calibration" | "refused",
                      "message": str | None,          # why not "ok"
                      "threshold": float | None,      # the class's gate threshold q_o
+                     "model_statement": str | None,  # the fitted model's words on its gate
                      "fitted_occupied_alpha": float | None,   # model.occupied_alpha_[c]:
                          # given (voxel gate) or the calibration voxels' miss rate (risk)
                      "fitted_gate_scan_risk": float | None,   # gate_scan_risk_[c] (risk):
@@ -444,6 +456,7 @@ def risk_section(rows: Any, alpha: Any, rare_classes: Sequence[int],
             entry[key] = {
                 "status": "ok", "message": None,
                 "threshold": _number(fitted.occupied_thresholds_[c]),
+                "model_statement": _gate_statement(fitted, c),
                 "fitted_occupied_alpha": _number(fitted.occupied_alpha_[c]),
                 "fitted_gate_scan_risk": _number(fitted.gate_scan_risk_[c]),
                 "fitted_gate_scan_empirical_risk": _number(fitted.gate_scan_empirical_risk_[c]),
@@ -543,9 +556,9 @@ def plot_risk_per_scan(table: pd.DataFrame, path: Path | str, *, title: str | No
     as a vertical line; the legend gives each method's mean over ALL test scans (the quantity
     risk control bounds, scans without the class at 0) and the share of scans above target.
 
-    ``table`` is :func:`risk_section`'s (or several concatenated, e.g. one per split seed:
-    their scans are pooled). The figure is titled with ``title`` (default: the table's
-    model). Returns ``path``.
+    ``table`` is :func:`risk_section`'s for one model (or several of its split seeds
+    concatenated: their scans are pooled). The figure is titled with ``title`` (default: the
+    table's model). Returns ``path``.
     """
     import matplotlib
 
@@ -557,9 +570,12 @@ def plot_risk_per_scan(table: pd.DataFrame, path: Path | str, *, title: str | No
     missing = needed - set(table.columns)
     if missing:
         raise ValueError(f"table: missing columns {sorted(missing)} (expected risk_section's)")
+    models = list(dict.fromkeys(table["model"].astype(str)))
+    if len(models) > 1:
+        raise ValueError(f"table: rows of several models {models}; draw one model per figure")
     classes = list(dict.fromkeys(table["class"]))
     n = max(len(classes), 1)
-    figure, axes = plt.subplots(1, n, figsize=(5.2 * n, 4.2), squeeze=False)
+    figure, axes = plt.subplots(1, n, figsize=(5.6 * n, 4.8), squeeze=False)
     colors = {"voxel-level gate": "#d55e00", "risk control": "#0072b2"}
     for axis, name in zip(axes[0], classes, strict=False):
         part = table[table["class"] == name]
@@ -576,10 +592,10 @@ def plot_risk_per_scan(table: pd.DataFrame, path: Path | str, *, title: str | No
             above = float((rows["miss_rate"] > target).mean())
             axis.step(np.r_[0.0, holding], np.r_[0.0, ecdf], where="post", color=color,
                       linewidth=2,
-                      label=f"{method}: mean {mean_all:.3f}, {100 * above:.0f}% of scans "
-                            f"above α_o (all {len(rows)} test scans)")
+                      label=f"{method}: mean {mean_all:.3f} and {100 * above:.0f}% of "
+                            f"scans above $\\alpha_o$, over all {len(rows)} test scans")
         axis.axvline(target, color="black", linestyle="--", linewidth=1.2,
-                     label=f"target α_o = {target:g}")
+                     label=f"target $\\alpha_o$ = {target:g}")
         n_scans = int(part.loc[part["method"] == part["method"].iloc[0], "class_voxels"]
                       .gt(0).sum())
         axis.set_title(f"{name} ({n_scans} test scans with the class)")
@@ -588,16 +604,15 @@ def plot_risk_per_scan(table: pd.DataFrame, path: Path | str, *, title: str | No
         axis.set_xlim(-0.02, 1.02)
         axis.set_ylim(0, 1.02)
         axis.grid(alpha=0.3)
-        axis.legend(loc="lower right", fontsize=8)
+        axis.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), fontsize=8, frameon=False)
     if not classes:
         axes[0][0].text(0.5, 0.5, "no rare class was calibrated", ha="center", va="center")
         axes[0][0].set_axis_off()
-    models = ", ".join(dict.fromkeys(table["model"].astype(str))) if len(table) else ""
     figure.suptitle(title if title is not None else
-                    f"Per-scan gate miss rate of the rare classes, model {models}")
+                    f"Per-scan gate miss rate of the rare classes, model {', '.join(models)}")
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=120)
+    figure.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(figure)
     return path
 
