@@ -395,12 +395,11 @@ def risk_section(rows: Any, alpha: Any, rare_classes: Sequence[int],
         loss = GateMiss(c, geometric_score=geometric_score, epsilon=epsilon)
         scores = loss.scores(cal_p[rows_c], cal_y[rows_c])
         curves = LossCurves.from_miss_shares(scores, cal_scans[rows_c], n_cal_scans)
-        n = curves.n_samples
-        min_alphas[c] = (n * float(curves.mean_losses()[-1]) + 1.0) / (n + 1)
         try:
-            ConformalRiskControl(alpha=target).fit_curves(curves)
+            min_alphas[c] = ConformalRiskControl(alpha=target).fit_curves(curves).min_alpha_
         except ValueError as error:
-            refusals[c] = (str(error), min_alphas[c])
+            n = curves.n_samples  # the adjusted risk at the largest threshold
+            refusals[c] = (str(error), (n * float(curves.mean_losses()[-1]) + 1.0) / (n + 1))
             notes.append(f"{names[c]}: risk control refused: {error}")
             continue
         gate_curves[c] = curves
