@@ -281,8 +281,9 @@ def risk_section(rows: Any, alpha: Any, rare_classes: Sequence[int],
     On each test scan, the miss rate of class ``c`` is the share of the scan's class-``c``
     voxels that the model's gate (``predict_occupied``: some rare class passes) leaves
     unflagged; a scan without class-``c`` voxels has miss rate 0, as the risk is defined. The
-    distribution is reported over all test scans (the population of the guarantee) and over
-    the scans that hold the class.
+    gate flags a voxel when any rare class passes its threshold, so each class's miss rate is
+    at most the one its own threshold certifies. The distribution is reported over all test
+    scans (the population of the guarantee) and over the scans that hold the class.
 
     Parameters
     ----------
