@@ -189,11 +189,17 @@ class ConformalClassifierMixin(BaseEstimator):
         self._start_fit(n_classes)
         self.n_calibration_ = int(n_rows)
         self.group_values_ = values
-        stages = [GroupedStage(stage, n_classes, values.shape[0], self._finish_groups)
-                  for stage in self._stages(n_classes)]
+        stages = self._grouped_stages(n_classes, values.shape[0])
         codes = group_codes(labels, positions.reshape(-1), n_classes)
         run_stages(stages, probabilities, codes, name)
         return self
+
+    def _grouped_stages(self, n_classes: int, n_user_groups: int):
+        """The calibration stages with groups: each stage behind :class:`GroupedStage`
+        (HCP runs its own, see :mod:`hcp._hierarchical_groups`); the stages read
+        ``label + K * group position`` codes."""
+        return [GroupedStage(stage, n_classes, n_user_groups, self._finish_groups)
+                for stage in self._stages(n_classes)]
 
     def _finish_groups(self, thresholds: np.ndarray, counts: np.ndarray,
                        fallback: np.ndarray) -> None:
@@ -222,9 +228,10 @@ class ConformalClassifierMixin(BaseEstimator):
         a per-group table of floors); ``None`` builds group by group."""
         return None
 
-    def _map_groups(self, X: Any, groups: Any) -> Any:
+    def _map_groups(self, X: Any, groups: Any, occupied: bool = False) -> Any:
         """Sets by group: each group's rows get that group's thresholds (host computation;
-        an Array API input gets its own namespace back)."""
+        an Array API input gets its own namespace back). ``occupied``: HCP's gate by group,
+        ``(n,)`` instead of sets."""
         raw, name = self._raw_probabilities(X)
         xp = foreign_namespace(raw)
         if xp is not None:
@@ -234,8 +241,10 @@ class ConformalClassifierMixin(BaseEstimator):
         check_n_classes(probabilities, self.n_classes_, name)
         positions = group_positions(groups, self.group_values_, probabilities.shape[0])
         builders: dict[int, Any] = {}
-        out = np.empty(probabilities.shape, dtype=bool)
-        by_table = self._grouped_table_builder(probabilities.dtype)
+        out = np.empty(probabilities.shape[:1] if occupied else probabilities.shape, dtype=bool)
+        by_table = None if occupied else self._grouped_table_builder(probabilities.dtype)
+        make = getattr(self, "_grouped_occupied_builder" if occupied else
+                       "_grouped_set_builder")
         for rows, block in validated_blocks(probabilities, name):
             where = positions[rows]
             part = out[rows]
@@ -244,8 +253,7 @@ class ConformalClassifierMixin(BaseEstimator):
                 continue
             for position in np.unique(where).tolist():  # a few groups, not rows
                 if position not in builders:
-                    builders[position] = self._grouped_set_builder(probabilities.dtype,
-                                                                   position)
+                    builders[position] = make(probabilities.dtype, position)
                 chosen = np.flatnonzero(where == position)
                 part[chosen] = builders[position](block[chosen])
         return out if xp is None else from_numpy(out, xp, device)

@@ -32,6 +32,14 @@ from hcp._array_api import (
     to_numpy,
 )
 from hcp._base import ConformalClassifierMixin
+from hcp._groups import GROUP_ATTRIBUTES
+from hcp._hierarchical_groups import (
+    GROUP_EXTRA_ATTRIBUTES,
+    check_hcp_group_state,
+    group_occupied_builder,
+    group_set_builder,
+    grouped_stages,
+)
 from hcp._sets import FloorComparison, RowFill, lac_floors
 from hcp._validation import (
     BLAS_BLOCK_ROWS,
@@ -789,12 +797,17 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         "rare_classes_", "is_rare_", "background_", "classes_", "n_classes_", "n_calibration_",
         "node_gate_thresholds_",
         "occupied_risk_", "gate_scan_risk_", "gate_scan_empirical_risk_", "n_scans_",
+        *GROUP_ATTRIBUTES, *GROUP_EXTRA_ATTRIBUTES,
     )
-    #: Fitted attributes a file may lack (written before trees): ``None`` then.
-    _optional_fitted_attributes = ("node_gate_thresholds_",)
+    #: Fitted attributes a file may lack (written before trees or groups): ``None`` then.
+    _optional_fitted_attributes = ("node_gate_thresholds_", *GROUP_ATTRIBUTES,
+                                   *GROUP_EXTRA_ATTRIBUTES)
+    _supports_groups = True
     node_gate_thresholds_: np.ndarray | None
     #: Per-scan gate curves given for the next fit (occupied_risk), consumed by it.
     _pending_gate_curves: dict | None = None
+    #: The group models of a fit with groups (rebuilt from group_fitted_ after loading).
+    _group_models: list | None = None
     #: What a file of an older format version means for parameters it does not hold.
     _legacy_params = {1: {"rule": "paper", "unattainable": "keep", "occupied_risk": None}}
 
@@ -1012,10 +1025,15 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
             return np.full(rare.shape[0], check_alpha(value, name))
         return check_class_alpha(value, n_classes, name)[rare]
 
-    def _check_fitted_state(self, fitted: dict, derived: dict) -> None:
+    def _check_fitted_state(self, fitted: dict, derived: dict,
+                            gate_patched: np.ndarray | None = None) -> None:
         """Loading: every array's dtype, shape and legal values, and Algorithm 1's relations
         between them (masks from the parameters, plug-in α_o, Proposition 1, +inf thresholds
-        exactly where the conformal rank exceeds the count)."""
+        exactly where the conformal rank exceeds the count). ``gate_patched`` (a group's
+        state, :mod:`hcp._hierarchical_groups`): the rare classes whose gate threshold is the
+        pooled one, exempt from the count checks of their own gate."""
+        own_gate = np.ones(fitted["n_classes_"], dtype=bool) if gate_patched is None else (
+            ~np.asarray(gate_patched, dtype=bool))
         k = fitted["n_classes_"]
         masks = {}
         for name in ("background_", "is_rare_"):
@@ -1035,7 +1053,7 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
                 "fitted.occupied_hits_/occupied_misses_: counts background rows or more rows "
                 f"than fitted.n_calibration_ = {fitted['n_calibration_']}"
             )
-        if (total[rare] == 0).any():
+        if (total[rare] == 0)[own_gate[rare]].any():
             raise ValueError("fitted.occupied_hits_: a rare class has no calibration rows")
         occupied_alpha = saved_array(fitted["occupied_alpha_"], "occupied_alpha_", "f", (k,),
                                      nan=True)
@@ -1056,8 +1074,10 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         if scan_gated:
             self._check_scan_gate_state(fitted, derived, gates, rare)
         else:
+            checked = rare[own_gate[rare]]
             check_infinite_where(
-                gates[rare], conformal_ranks(total[rare], occupied_alpha[rare]) > total[rare],
+                gates[checked],
+                conformal_ranks(total[checked], occupied_alpha[checked]) > total[checked],
                 "occupied_thresholds_ (rare classes in order)",
             )
             for name in ("occupied_risk_", "gate_scan_risk_", "gate_scan_empirical_risk_"):
@@ -1071,7 +1091,11 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
                    "fitted.background_")
         foreground = np.flatnonzero(~background)
         if self.rule == "direct":
-            ranks = conformal_ranks(total[foreground], alpha[foreground]) + is_rare[foreground]
+            bumps = is_rare.astype(np.int64)  # as _rank_bumps: one per gate fitted on y
+            if derived["gated_nodes_"].size:
+                bumps += (derived["tree_"].membership[derived["gated_nodes_"]]
+                          & is_rare[None, :]).sum(axis=0)
+            ranks = conformal_ranks(total[foreground], alpha[foreground]) + bumps[foreground]
             infinite = ranks > hits[foreground]
         else:
             a_s = semantic[foreground]
@@ -1124,6 +1148,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         if not scan_gated:
             fitted.update({name: derived[name] for name in (
                 "occupied_risk_", "gate_scan_risk_", "gate_scan_empirical_risk_", "n_scans_")})
+        if gate_patched is None:
+            check_hcp_group_state(self, fitted, derived)
 
     def _check_scan_gate_state(self, fitted: dict, derived: dict, gates: np.ndarray,
                                rare: np.ndarray) -> None:
@@ -1495,10 +1521,28 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
 
         return occupied
 
-    def predict_occupied(self, X: Any) -> np.ndarray:
-        """Geometric level: ``(n,)`` bool, True where some rare class passes its gate."""
+    def predict_occupied(self, X: Any, groups: Any = None) -> np.ndarray:
+        """Geometric level: ``(n,)`` bool, True where some rare class passes its gate
+        (with groups — required exactly when fitted with them — each row's group's gate)."""
         self._check_fitted()
+        if self._check_groups_at_predict(groups):
+            return self._map_groups(X, groups, occupied=True)
         return self._map_blocks(X, "_occupied_builder", None)
+
+    # -- groups (Mondrian): hcp._hierarchical_groups -----------------------------------
+    def _grouped_stages(self, n_classes: int, n_user_groups: int):
+        return grouped_stages(self, n_classes, n_user_groups)
+
+    def _grouped_set_builder(self, dtype: np.dtype, position: int):
+        return group_set_builder(self, dtype, position)
+
+    def _grouped_occupied_builder(self, dtype: np.dtype, position: int):
+        return group_occupied_builder(self, dtype, position)
+
+    def _clear_groups(self) -> None:
+        for attribute in (*GROUP_ATTRIBUTES, *GROUP_EXTRA_ATTRIBUTES):
+            setattr(self, attribute, None)
+        self._group_models = None
 
     # -- semantic level ------------------------------------------------------------------
     def _gated_thresholds(self) -> np.ndarray:

@@ -319,7 +319,8 @@ def fit_stages(model: Any, n_classes: int, run_pass: Callable[[PassTask], dict],
     """Fit ``model`` exactly; ``run_pass(task)`` applies a :class:`PassTask` to all chunks, merged.
 
     With ``group_values`` (sorted), the chunks' labels are ``label + K * position`` codes and
-    every stage runs behind :class:`hcp._groups.GroupedStage`, as ``fit(..., groups=g)`` does.
+    the stages are the model's ``_grouped_stages`` (:class:`hcp._groups.GroupedStage`; HCP:
+    :mod:`hcp._hierarchical_groups`), as ``fit(..., groups=g)`` runs them.
 
     Examples
     --------
@@ -331,16 +332,14 @@ def fit_stages(model: Any, n_classes: int, run_pass: Callable[[PassTask], dict],
     >>> model.threshold_ == hcp.SplitConformalClassifier(alpha=0.1).fit(P, y).threshold_
     True
     """
-    from hcp._groups import GroupedStage
-
     if group_values is not None and not getattr(model, "_supports_groups", False):
         raise ValueError(f"groups: {type(model).__name__} does not calibrate by groups")
     model._start_fit(n_classes)
-    stages = model._stages(n_classes)
-    if group_values is not None:
+    if group_values is None:
+        stages = model._stages(n_classes)
+    else:
         model.group_values_ = group_values
-        stages = [GroupedStage(stage, n_classes, group_values.shape[0], model._finish_groups)
-                  for stage in stages]
+        stages = model._grouped_stages(n_classes, group_values.shape[0])
     for index, stage in enumerate(stages):
         rows = run_stage(stage, run_pass, n_classes, index == 0, max_candidates)
         if index == 0:

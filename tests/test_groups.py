@@ -197,8 +197,8 @@ def test_bad_groups():
         grouped.predict_set(P[:2], groups=[g[0], 99])
     with pytest.raises(ValueError, match=r"groups: expected shape \(2,\)"):
         grouped.predict_set(P[:2], groups=g[:3])
-    hcp = HierarchicalConformalClassifier(alpha=0.2, rare_classes=[2])
-    with pytest.raises(ValueError, match="does not calibrate by groups"):
+    hcp = HierarchicalConformalClassifier(alpha=0.2, rare_classes=[2], rule="paper")
+    with pytest.raises(ValueError, match="rule='direct' only"):
         hcp.fit(P, y, groups=g)
 
 
@@ -263,8 +263,9 @@ def test_fit_streaming_group_errors():
     with pytest.raises(ValueError, match="group_values: .* repeats"):
         fit_streaming(ClassConditionalConformalClassifier(alpha=0.2), chunks,
                       group_values=[1, 1])
-    with pytest.raises(ValueError, match="does not calibrate by groups"):
-        fit_streaming(HierarchicalConformalClassifier(alpha=0.2, rare_classes=[2]), chunks,
+    with pytest.raises(ValueError, match="rule='direct' only"):
+        fit_streaming(HierarchicalConformalClassifier(alpha=0.2, rare_classes=[2],
+                                                      rule="paper"), chunks,
                       group_values=np.unique(g))
 
 
