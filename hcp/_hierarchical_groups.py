@@ -135,21 +135,17 @@ def _check_grouped_params(model: Any) -> None:
             "threshold over whole scans, not a per-group quantile); use occupied_alpha")
 
 
-def grouped_stages(model: Any, n_classes: int, n_user_groups: int):
-    """The calibration stages of ``model`` (fitted parameters already set) with groups."""
-    from hcp.hierarchical import (
-        HierarchicalConformalClassifier,
-        _GeometricStage,
-        _NodeGateStage,
-        _SemanticStage,
-        _SizeStage,
-    )
-
+def grouped_stages(model: Any, n_classes: int, n_user_groups: int, stage_classes: tuple,
+                   size_margin: float):
+    """The calibration stages of ``model`` (fitted parameters already set) with groups;
+    ``stage_classes`` are HCP's geometric, node gate, semantic and size stages (this module
+    imports nothing of :mod:`hcp.hierarchical`, which builds on it)."""
+    _GeometricStage, _NodeGateStage, _SemanticStage, _SizeStage = stage_classes  # noqa: N806
     _check_grouped_params(model)
     params = model.get_params(deep=False)
     subs = []
     for _ in range(n_user_groups):
-        sub = HierarchicalConformalClassifier(**params)
+        sub = type(model)(**params)
         sub._start_fit(n_classes)
         subs.append(sub)
     members = [model, *subs]
@@ -197,7 +193,7 @@ def grouped_stages(model: Any, n_classes: int, n_user_groups: int):
         yield FanOutStage(sizes, n_classes, n_user_groups)
     entries = {m: stage.entries for m, stage in sizes}
     _store_group_state(model, subs, state["cells"], state["gate_fallback"])
-    _warn_group_fallback(model, subs, semantic[1:], entries)
+    _warn_group_fallback(model, subs, semantic[1:], entries, size_margin)
 
 
 def _store_group_state(model: Any, subs: list, cells: np.ndarray,
@@ -236,10 +232,10 @@ def _fitted_state(sub: Any) -> dict:
                             "group_fallback_", *GROUP_EXTRA_ATTRIBUTES)}
 
 
-def _warn_group_fallback(model: Any, subs: list, semantic: list, entries: dict) -> None:
+def _warn_group_fallback(model: Any, subs: list, semantic: list, entries: dict,
+                         size_margin: float) -> None:
     """One warning naming every (class, group) cell that does not use its own direct-rule
     threshold, and why."""
-    from hcp.hierarchical import SIZE_MARGIN
     from hcp.quantile import minimum_calibration_size
 
     values = model.group_values_
@@ -269,7 +265,7 @@ def _warn_group_fallback(model: Any, subs: list, semantic: list, entries: dict) 
             if fallback[y, g]:
                 continue
             reasons.append(f"class {y} in group {int(values[g])} ({inside} set entries "
-                           f"through the gate, {without} without, more than {SIZE_MARGIN:g} "
+                           f"through the gate, {without} without, more than {size_margin:g} "
                            "times): calibrated without the gate in this group")
     if reasons:
         shown = "; ".join(reasons[:8])
@@ -289,9 +285,7 @@ def group_models(model: Any) -> list:
 
 
 def _rebuild(model: Any, state: dict) -> Any:
-    from hcp.hierarchical import HierarchicalConformalClassifier
-
-    sub = HierarchicalConformalClassifier(**model.get_params(deep=False))
+    sub = type(model)(**model.get_params(deep=False))
     derived = sub._check_params(model.n_classes_)
     for name, value in derived.items():
         setattr(sub, name, value)
@@ -408,10 +402,9 @@ def _checked_group_state(model: Any, fitted: dict, derived: dict, raw: dict, g: 
                          cells: np.ndarray, gate_fallback: np.ndarray) -> Any:
     """One group's state, checked as a fit without groups on the group's rows is (a gate cell
     that fell back holds the pooled threshold instead of its own)."""
-    from hcp.hierarchical import HierarchicalConformalClassifier
     from hcp.persistence import check_same
 
-    sub = HierarchicalConformalClassifier(**model.get_params(deep=False))
+    sub = type(model)(**model.get_params(deep=False))
     expected = [name for name in sub._fitted_attributes if name not in (
         "group_values_", "group_thresholds_", "group_counts_", "group_fallback_",
         *GROUP_EXTRA_ATTRIBUTES)]

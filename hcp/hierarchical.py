@@ -1531,7 +1531,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
 
     # -- groups (Mondrian): hcp._hierarchical_groups -----------------------------------
     def _grouped_stages(self, n_classes: int, n_user_groups: int):
-        return grouped_stages(self, n_classes, n_user_groups)
+        return grouped_stages(self, n_classes, n_user_groups, (
+            _GeometricStage, _NodeGateStage, _SemanticStage, _SizeStage), SIZE_MARGIN)
 
     def _grouped_set_builder(self, dtype: np.dtype, position: int):
         return group_set_builder(self, dtype, position)
