@@ -690,6 +690,17 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
     class that passes its threshold); occupied rows get ``{y not background : 1 - p_y <= q_s^y}``
     (fallback classes: their CCCP threshold), which may be empty ("occupied, class unknown").
 
+    Groups (Mondrian, ``fit(X, y, groups=g)``, e.g. range bands): both levels are calibrated
+    per (class, group) — each rare class's gate ``q_o^{y,g}`` on its rows in group ``g``, each
+    class's direct-rule threshold ``q^{y,g}`` on its rows in ``g`` through ``g``'s gate, the
+    fallbacks decided within ``g`` — so each group's fit is HCP without groups on the group's
+    rows and ``P(y in C(x) | Y = y, G = g) >= 1 - α_y`` holds per cell (docs/math.md, "HCP
+    with groups"). A cell with too few rows (for its gate level ``α_o^y`` or its CCCP rank at
+    ``α_y``) is predicted by the fit without groups, whose attributes the model keeps as its
+    own, and is named in ``group_fallback_`` and one warning. ``predict_set``,
+    ``predict_occupied`` and ``predict_node`` then take the rows' groups. Needs
+    ``rule="direct"`` and no ``occupied_risk``.
+
     Parameters
     ----------
     estimator : object with ``predict_proba`` or None
@@ -724,7 +735,7 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         gate on its path passes, and calibrated by the direct rule on that composite score
         (docs/math.md: an exact class-conditional guarantee per leaf; a rare leaf's rank is
         one higher per gate on its path that its rows fit). Needs ``rule="direct"`` when
-        some node below ``occupied`` is gated. HCP does not take ``groups`` yet.
+        some node below ``occupied`` is gated.
     occupied_risk : None, float, dict or array of length K
         A per-*scan* gate: the rare classes' gate thresholds are chosen by conformal risk
         control over calibration scans (:class:`hcp.ConformalRiskControl` on each scan's share
@@ -771,6 +782,26 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         threshold (NaN elsewhere).
     n_scans_ : int
         Calibration scans of the risk-controlled gate (0 without ``occupied_risk``).
+    group_values_ : (G,) int or None
+        With ``fit(..., groups=g)``: the sorted group values (``None`` without groups; so are
+        the attributes below). The attributes above are then those of the fit without groups.
+    group_counts_ : (K, G) int
+        Calibration rows per (class, group).
+    group_thresholds_ : (K, G) float
+        Per cell, the direct-rule threshold inside the group's gate (the pooled
+        ``semantic_thresholds_`` where the cell falls back; NaN for background classes).
+    group_occupied_thresholds_ : (K, G) float
+        Each group's gate thresholds ``q_o^{y,g}`` (NaN for non-rare classes).
+    group_gate_fallback_ : (K, G) bool
+        Rare-class cells with too few rows for ``α_o^y``: the group's gate uses the pooled
+        ``q_o^y`` (and in a tree the pooled node gates of ``y``).
+    group_fallback_ : (K, G) bool
+        Cells predicted by the fit without groups: too few rows for the class's CCCP rank at
+        ``α_y``, or a rare class whose gate cell falls back.
+    group_fitted_ : list of G dicts
+        Each group's own fitted state (the attributes of HCP fitted on the group's rows, with
+        the pooled gate in its fallen-back cells); its ``fallback_classes_`` etc. say which
+        classes the group calibrates without its gate.
     classes_, n_classes_, n_calibration_
 
     Examples
@@ -789,6 +820,13 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
     True
     >>> model.fallback_classes_.tolist()
     []
+    >>> bands = rng.integers(0, 2, size=3000)  # e.g. near / far
+    >>> by_band = HierarchicalConformalClassifier(alpha=0.2, rare_classes=[2],
+    ...                                           occupied_alpha=0.1).fit(P, y, groups=bands)
+    >>> by_band.group_occupied_thresholds_.shape, bool(by_band.group_fallback_.any())
+    ((3, 2), False)
+    >>> by_band.predict_set(P[:2], groups=bands[:2]).shape
+    (2, 3)
     """
 
     _fitted_attributes = (
@@ -1251,7 +1289,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         X : (n, K) probabilities if ``estimator`` is None, else the estimator's input.
         y : (n,) labels.
         groups : (n,) integers or None
-            Mondrian groups, as for SCP and CCCP: one calibration per (class, group).
+            Mondrian groups, as for SCP and CCCP: the gate and the direct rule calibrated per
+            (class, group), see the class doc; too-small cells use the fit without groups.
         scan_index : (n,) int, optional
             The scan of each row; with ``occupied_risk`` the rare classes' gate is chosen by
             conformal risk control over these scans (every distinct value is one scan).
