@@ -67,6 +67,13 @@ class FanOutStage(CalibrationStage):
         self.after = after
 
     def score_rows(self, probabilities, labels):
+        return self._rows(probabilities, labels, "score_rows")
+
+    def code_rows(self, probabilities, labels):
+        """The parts' float16 codes when every part codes its rows (else ``None``: scored)."""
+        return self._rows(probabilities, labels, "code_rows")
+
+    def _rows(self, probabilities, labels, method: str):
         codes = np.asarray(labels, dtype=np.int64)
         decoded, positions = codes % self.n_classes, codes // self.n_classes
         scores, groups = [], []
@@ -79,10 +86,14 @@ class FanOutStage(CalibrationStage):
                 if not rows.size:
                     continue
                 block, block_labels = probabilities[rows], decoded[rows]
-            part_scores, part_groups, part_tally = stage.score_rows(block, block_labels)
+            result = getattr(stage, method)(block, block_labels)
+            if result is None:  # this part has no codes for these rows
+                return None
+            part_scores, part_groups, part_tally = result
             part_groups = (np.zeros(part_scores.shape[0], dtype=np.int64) if part_groups is None
                            else np.asarray(part_groups, dtype=np.int64))
-            scores.append(np.asarray(part_scores, dtype=np.float64))
+            scores.append(part_scores if method == "code_rows"
+                          else np.asarray(part_scores, dtype=np.float64))
             groups.append(np.where(part_groups >= 0, part_groups + self.offsets[index], -1))
             if part_tally is not None and stage.tally_size:
                 start = self.tally_offsets[index]
@@ -92,7 +103,8 @@ class FanOutStage(CalibrationStage):
             tally[self.tally_offsets[-1]:] += np.bincount(
                 cells, minlength=self.n_classes * self.n_user_groups)
         if not scores:
-            return np.empty(0), np.empty(0, dtype=np.int64), tally if self.tally_size else None
+            empty = np.empty(0, dtype=np.uint16 if method == "code_rows" else np.float64)
+            return empty, np.empty(0, dtype=np.int64), tally if self.tally_size else None
         return (np.concatenate(scores), np.concatenate(groups),
                 tally if self.tally_size else None)
 

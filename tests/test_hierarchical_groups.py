@@ -283,17 +283,20 @@ def _float_rows(rng, n, dtype, n_classes=4):
     return (P / P.sum(axis=1, keepdims=True)).astype(dtype), y, g
 
 
-@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
-def test_fit_streaming_with_groups_equals_fit(dtype):
+@pytest.mark.parametrize(("dtype", "gate"), [(np.float16, "kl"), (np.float16, "lac"),
+                                            (np.float32, "kl"), (np.float64, "occupied")])
+def test_fit_streaming_with_groups_equals_fit(dtype, gate):
+    """float16 rows take the code histograms (every stage, with the LAC gate), the others the
+    radix passes."""
     from hcp.streaming import fit_streaming
 
     rng = np.random.default_rng(8)
     P, y, g = _float_rows(rng, 5000, dtype)
     g[:25] = 40  # fallback cells too
     chunks = [(P[i:i + 900], y[i:i + 900], g[i:i + 900]) for i in range(0, 5000, 900)]
-    streamed = _quiet(fit_streaming, _model(), chunks, group_values=np.unique(g),
-                      max_candidates=64)  # small: the radix passes run too
-    reference = _quiet(_model().fit, P, y, groups=g)
+    streamed = _quiet(fit_streaming, _model(geometric_score=gate), chunks,
+                      group_values=np.unique(g), max_candidates=64)  # small: radix passes too
+    reference = _quiet(_model(geometric_score=gate).fit, P, y, groups=g)
     _same_fit(streamed, reference)
     np.testing.assert_array_equal(streamed.predict_set(P, groups=g),
                                   reference.predict_set(P, groups=g))
