@@ -34,7 +34,7 @@ from hcp.calibration import CalibrationStage
 from hcp.quantile import conformal_ranks
 
 __all__ = ["FanOutStage", "GROUP_EXTRA_ATTRIBUTES", "grouped_stages", "group_set_builder",
-           "group_occupied_builder", "check_hcp_group_state"]
+           "group_occupied_builder", "group_guarantees", "check_hcp_group_state"]
 
 #: HCP's fitted group attributes beyond :data:`hcp._groups.GROUP_ATTRIBUTES`.
 GROUP_EXTRA_ATTRIBUTES = ("group_gate_fallback_", "group_occupied_thresholds_",
@@ -285,6 +285,36 @@ def _warn_group_fallback(model: Any, subs: list, semantic: list, entries: dict,
         warnings.warn(f"HierarchicalConformalClassifier: {shown}{more} (see group_fallback_, "
                       "group_gate_fallback_ and each group's fallback_classes_)",
                       UserWarning, stacklevel=7)
+
+
+def group_guarantees(model: Any) -> list[str]:
+    """The voxel statements of a model fitted with groups, per class (and rare-class gate):
+    which groups calibrate it on their own rows, and which use the fit without groups."""
+    values = model.group_values_
+    listed = lambda mask: [int(v) for v in values[mask]]  # noqa: E731
+    out = []
+    subs = group_models(model)
+    for y in np.flatnonzero(~model.background_).tolist():
+        target = 1 - float(model.alpha_[y])
+        own = ~model.group_fallback_[y]
+        without_gate = np.array([y in set(sub.fallback_classes_.tolist()) for sub in subs])
+        ungated = listed(own & without_gate)
+        text = (f"class {y}: P(y in set | voxel of class y in group g) >= {target:.4g} for "
+                f"groups {listed(own)} (one conformal step on the group's rows through the "
+                "group's gate" + (f"; without the gate in groups {ungated}" if ungated else "")
+                + ")")
+        if (~own).any():
+            text += (f"; groups {listed(~own)} have too few rows and use the fit without "
+                     f"groups (P(y in set | voxel of class y) >= {target:.4g} over all groups)")
+        out.append(text)
+    for y in model.rare_classes_.tolist():
+        own = ~model.group_gate_fallback_[y]
+        out.append(f"class {y}: P(group g's gate flags a voxel of class y in group g) >= "
+                   f"{1 - float(model.occupied_alpha_[y]):.4g} for groups {listed(own)} "
+                   "(voxel quantile of the gate in the group)"
+                   + (f"; groups {listed(~own)} use the gate without groups" if (~own).any()
+                      else ""))
+    return out
 
 
 def group_models(model: Any) -> list:

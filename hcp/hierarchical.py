@@ -36,6 +36,7 @@ from hcp._groups import GROUP_ATTRIBUTES
 from hcp._hierarchical_groups import (
     GROUP_EXTRA_ATTRIBUTES,
     check_hcp_group_state,
+    group_guarantees,
     group_occupied_builder,
     group_set_builder,
     grouped_stages,
@@ -1403,6 +1404,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         over exchangeable scans (:mod:`hcp.risk`).
         """
         self._check_fitted()
+        if getattr(self, "group_values_", None) is not None:  # Mondrian: per (class, group)
+            return {"voxel": group_guarantees(self), "scan": []}
         voxel, scan = [], []
         fallback = set(np.asarray(getattr(self, "fallback_classes_", [])).tolist())
         for y in np.flatnonzero(~self.background_).tolist():

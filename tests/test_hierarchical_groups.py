@@ -136,6 +136,12 @@ def test_small_cells_fall_back_to_the_pooled_model_and_are_named():
     np.testing.assert_array_equal(model.group_fallback_[:, column], expected)
     assert model.group_gate_fallback_[:, column].tolist() == [False, False, False, True]
     assert model.group_occupied_thresholds_[3, column] == model.occupied_thresholds_[3]
+    voxel = model.guarantees()["voxel"]
+    assert voxel[2].startswith("class 3: P(y in set | voxel of class y in group g) >= 0.9 for "
+                               "groups [2, 7, 12] ")
+    assert "groups [99] have too few rows and use the fit without groups" in voxel[2]
+    assert voxel[3].endswith("for groups [2, 7, 12] (voxel quantile of the gate in the group); "
+                             "groups [99] use the gate without groups")
     rows = g == 99
     pooled = _quiet(_model().fit, P, y)
     sets = model.predict_set(P[rows], groups=g[rows])
