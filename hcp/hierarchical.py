@@ -1401,7 +1401,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         """What the fitted model promises, per class: ``{"voxel": [...], "scan": [...]}``.
 
         Voxel statements hold over exchangeable calibration and test voxels; scan statements
-        over exchangeable scans (:mod:`hcp.risk`).
+        over exchangeable scans (:mod:`hcp.risk`). Fitted with groups, the statements are per
+        (class, group), over voxels exchangeable within each cell.
         """
         self._check_fitted()
         if getattr(self, "group_values_", None) is not None:  # Mondrian: per (class, group)
