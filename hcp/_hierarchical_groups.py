@@ -46,11 +46,12 @@ class FanOutStage(CalibrationStage):
     0 sees every row, member ``g + 1`` the rows of user group ``g``. With ``cell_counts`` the
     tally also counts the rows of every (class, group) cell (``K * G`` entries at its end).
 
-    ``ranks_of`` optionally maps a part's position to its own rank function (used for the
-    group models' gates, where a cell without rows falls back instead of failing)."""
+    With ``lenient_gates`` the group models' gate stages rank without their check that every
+    rare class has rows (a cell without rows falls back instead of failing). ``after(cells)``
+    runs once every part has finished."""
 
     def __init__(self, parts: list, n_classes: int, n_user_groups: int,
-                 cell_counts: bool = False, ranks_of: dict | None = None,
+                 cell_counts: bool = False, lenient_gates: bool = False,
                  after: Any = None):
         self.parts = parts
         self.n_classes = int(n_classes)
@@ -63,7 +64,7 @@ class FanOutStage(CalibrationStage):
         self.cell_counts = cell_counts
         self.tally_size = int(self.tally_offsets[-1]) + (
             self.n_classes * self.n_user_groups if cell_counts else 0)
-        self.ranks_of = ranks_of or {}
+        self.lenient_gates = lenient_gates
         self.after = after
 
     def score_rows(self, probabilities, labels):
@@ -116,10 +117,14 @@ class FanOutStage(CalibrationStage):
 
     def ranks(self, counts, tally):
         out = []
-        for index, (_, stage) in enumerate(self.parts):
+        for index, (member, stage) in enumerate(self.parts):
             part = np.asarray(counts[self.offsets[index] : self.offsets[index + 1]], np.int64)
-            rank = self.ranks_of.get(index, stage.ranks)
-            out.append(np.asarray(rank(part, self._part_tally(tally, index, stage)), np.int64))
+            if self.lenient_gates and member:
+                rare = stage.model.rare_classes_
+                rank = conformal_ranks(part, stage.model.occupied_alpha_[rare])
+            else:
+                rank = stage.ranks(part, self._part_tally(tally, index, stage))
+            out.append(np.asarray(rank, np.int64))
         return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
 
     def finish(self, thresholds, counts, tally):
@@ -162,38 +167,13 @@ def grouped_stages(model: Any, n_classes: int, n_user_groups: int, stage_classes
         subs.append(sub)
     members = [model, *subs]
     model._group_models = subs
-    rare = model.rare_classes_
-    state: dict = {}
-
-    def sub_gate_ranks(sub):
-        return lambda counts, tally: conformal_ranks(counts, sub.occupied_alpha_[rare])
-
-    def after_gates(cells):
-        state["cells"] = cells
-        ranks = np.stack([conformal_ranks(cells[rare, g], model.occupied_alpha_[rare])
-                          for g in range(n_user_groups)], axis=1)
-        gate_fallback = np.zeros((n_classes, n_user_groups), dtype=bool)
-        gate_fallback[rare] = ranks > cells[rare]
-        state["gate_fallback"] = gate_fallback
-        for g, sub in enumerate(subs):
-            fell = rare[gate_fallback[rare, g]]
-            sub.occupied_thresholds_[fell] = model.occupied_thresholds_[fell]
-            sub.n_calibration_ = int(cells[:, g].sum())
-
+    fit = _GroupFit(model, subs)
     yield FanOutStage([(m, _GeometricStage(member)) for m, member in enumerate(members)],
-                      n_classes, n_user_groups, cell_counts=True,
-                      ranks_of={m: sub_gate_ranks(sub) for m, sub in enumerate(subs, 1)},
-                      after=after_gates)
+                      n_classes, n_user_groups, cell_counts=True, lenient_gates=True,
+                      after=fit.after_gates)
     if model.gated_nodes_.size:
-        def after_nodes(_):
-            for g, sub in enumerate(subs):
-                fell = np.flatnonzero(state["gate_fallback"][:, g])
-                table = sub.node_gate_thresholds_
-                assert table is not None  # a tree with gated nodes
-                table[:, fell] = model.node_gate_thresholds_[:, fell]
-
         yield FanOutStage([(m, _NodeGateStage(member)) for m, member in enumerate(members)],
-                          n_classes, n_user_groups, after=after_nodes)
+                          n_classes, n_user_groups, after=fit.after_nodes)
     else:
         for member in members:
             member.node_gate_thresholds_ = None
@@ -204,8 +184,38 @@ def grouped_stages(model: Any, n_classes: int, n_user_groups: int, stage_classes
     if sizes:
         yield FanOutStage(sizes, n_classes, n_user_groups)
     entries = {m: stage.entries for m, stage in sizes}
-    _store_group_state(model, subs, state["cells"], state["gate_fallback"])
+    _store_group_state(model, subs, fit.cells, fit.gate_fallback)
     _warn_group_fallback(model, subs, semantic[1:], entries, size_margin)
+
+
+class _GroupFit:
+    """What the stages of a grouped fit hand on (plain attributes and bound methods, so the
+    stages stay picklable for Dask workers): the cell counts, the gate cells that fall back,
+    and the pooled gate thresholds copied into those cells."""
+
+    def __init__(self, model: Any, subs: list):
+        self.model, self.subs = model, subs
+        self.cells: np.ndarray = np.zeros((0, 0), dtype=np.int64)
+        self.gate_fallback: np.ndarray = np.zeros((0, 0), dtype=bool)
+
+    def after_gates(self, cells: np.ndarray) -> None:
+        model, rare = self.model, self.model.rare_classes_
+        self.cells = cells
+        ranks = np.stack([conformal_ranks(cells[rare, g], model.occupied_alpha_[rare])
+                          for g in range(cells.shape[1])], axis=1)
+        self.gate_fallback = np.zeros(cells.shape, dtype=bool)
+        self.gate_fallback[rare] = ranks > cells[rare]
+        for g, sub in enumerate(self.subs):
+            fell = rare[self.gate_fallback[rare, g]]
+            sub.occupied_thresholds_[fell] = model.occupied_thresholds_[fell]
+            sub.n_calibration_ = int(cells[:, g].sum())
+
+    def after_nodes(self, _cells: Any) -> None:
+        for g, sub in enumerate(self.subs):
+            fell = np.flatnonzero(self.gate_fallback[:, g])
+            table = sub.node_gate_thresholds_
+            assert table is not None  # a tree with gated nodes
+            table[:, fell] = self.model.node_gate_thresholds_[:, fell]
 
 
 def _store_group_state(model: Any, subs: list, cells: np.ndarray,

@@ -494,8 +494,10 @@ def test_workers_are_asked_for_this_distribution():
 
 
 @pytest.mark.filterwarnings("ignore:.*too few calibration rows:UserWarning")
+@pytest.mark.filterwarnings("ignore:HierarchicalConformalClassifier. class:UserWarning")
 @pytest.mark.parametrize("name, dtype", [("scp", np.float16), ("cccp", np.float16),
-                                         ("cccp", np.float32)])
+                                         ("cccp", np.float32), ("hcp-kl", np.float16),
+                                         ("hcp-lac", np.float32)])
 def test_cluster_scans_with_groups_equal_fit_stream(client, name, dtype):
     scans = six_class_scans(5, seed=45, dtype=dtype, ignored=0.2)
     bands = np.random.default_rng(5).integers(0, 3, size=(6, 5, 4)) * 10
