@@ -8,6 +8,8 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hcp import HierarchicalConformalClassifier, LabelTree, load_json
 from hcp.quantile import conformal_rank
@@ -386,3 +388,22 @@ def test_tree_model_whose_rare_leaf_lacks_only_its_extra_ranks_loads():
     assert model.semantic_thresholds_[4] == np.inf
     np.testing.assert_array_equal(load_json(model.to_json()).predict_set(P),
                                   model.predict_set(P))
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 10_000), shift=st.integers(-50, 50),
+       scale=st.sampled_from([1, 3, 1000]))
+def test_row_order_and_group_names_do_not_change_the_sets(seed, shift, scale):
+    """The fit depends on the rows of each cell, not on the row order or the group values
+    (any strictly increasing renaming gives the same sets)."""
+    rng = np.random.default_rng(seed)
+    P, y, g = _banded(rng, 1500)
+    order = rng.permutation(1500)
+    renamed = g * scale + shift
+    model = _quiet(_model().fit, P, y, groups=g)
+    other = _quiet(_model().fit, P[order], y[order], groups=renamed[order])
+    for name in ("group_thresholds_", "group_occupied_thresholds_", "group_fallback_",
+                 "group_counts_", "semantic_thresholds_", "occupied_thresholds_"):
+        np.testing.assert_array_equal(getattr(other, name), getattr(model, name), name)
+    np.testing.assert_array_equal(other.predict_set(P, groups=renamed),
+                                  model.predict_set(P, groups=g))
