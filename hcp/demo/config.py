@@ -39,23 +39,27 @@ VARIANT_NAMES: tuple[str, ...] = tuple(name for name, _, _ in VARIANTS)
 #: Network families trained by ``hcp demo train``: family name -> TrainConfig overrides.
 #: "default" is the demo's own family (all four variants). "voxformer-like" aims at VoxFormer's
 #: error profile on SemanticKITTI (base IoU 44, mIoU 13, precision 62, recall 60) by honest
-#: means only (docs/demo.md, "Network families"): half-width image encoder and 3D head, an
-#: eighth of the default step budget, and a frozen depth model with 12 times the world's
-#: stereo disparity noise and bias (a much worse depth network); only base and Depth-UP.
+#: means only (docs/demo.md, "Network families"): half-width image encoder and 3D head, 1000
+#: steps (0.4 of the default budget), inverse-frequency class weights with the empty class
+#: weighted 8 times (the two together trade the argmax's geometry against its rare classes),
+#: and a frozen depth model with 12 times the world's stereo disparity noise and bias (a
+#: monocular-like depth network); only base and Depth-UP.
 FAMILIES: dict[str, dict] = {
     "default": {},
     "voxformer-like": {
         "variants": ("base", "depth-up"),
         "image_channels": 6,
         "hidden_channels": 8,
-        "steps": 300,
+        "steps": 1000,
+        "class_weighting": "inverse-frequency",
+        "empty_weight": 8.0,
         "depth_error_scale": 12.0,
     },
 }
 
 # Class-weighting rules of the occupancy networks' cross-entropy (TrainConfig.class_weighting;
 # hcp.demo.network.class_weights implements them).
-CLASS_WEIGHTINGS: tuple[str, ...] = ("inverse-sqrt", "inverse-log")
+CLASS_WEIGHTINGS: tuple[str, ...] = ("inverse-sqrt", "inverse-frequency", "inverse-log")
 
 # Person and bicyclist, the paper's safety-critical rare classes (SemanticKITTI learning map).
 RARE_CLASSES: tuple[int, ...] = (6, 7)
@@ -105,8 +109,11 @@ class TrainConfig:
         ``batch`` frames and one ``crop_size`` x ``crop_size`` column (all heights) of their
         volumes.
     class_weighting : str
-        The cross-entropy's class weights: ``"inverse-sqrt"`` (default) or
-        ``"inverse-log"`` (see :func:`hcp.demo.network.class_weights`).
+        The cross-entropy's class weights: ``"inverse-sqrt"`` (default),
+        ``"inverse-frequency"`` or ``"inverse-log"`` (see
+        :func:`hcp.demo.network.class_weights`).
+    empty_weight : float
+        Multiplies the empty class's cross-entropy weight (1: the rule's own weight).
     image_channels, depth_channels, hidden_channels : int
         Widths of the 2D image encoder (F_I), the PSS depth encoder (F_D) and the 3D head.
     depth_base_channels : int
@@ -140,6 +147,7 @@ class TrainConfig:
     lr: float = 1e-2
     weight_decay: float = 0.01
     class_weighting: str = "inverse-sqrt"
+    empty_weight: float = 1.0
     image_channels: int = 12
     depth_channels: int = 6
     hidden_channels: int = 16
@@ -153,7 +161,7 @@ class TrainConfig:
                               "image_channels", "depth_channels", "hidden_channels",
                               "depth_base_channels"))
         _positive_floats(self, ("voxel_size", "downscale", "lr", "std_head_lr",
-                                "depth_error_scale"))
+                                "depth_error_scale", "empty_weight"))
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ValueError(f"seeds: expected distinct training seeds, got {self.seeds!r}")
         for position, seed in enumerate(self.seeds):

@@ -170,34 +170,51 @@ class OccupancyNetwork(nn.Module):
 #: Largest weight of the "inverse-sqrt" rule (classes absent from the labels get it too).
 MAX_CLASS_WEIGHT = 50.0
 
+#: Largest weight of the "inverse-frequency" rule (absent classes get it too).
+MAX_INVERSE_FREQUENCY_WEIGHT = 200.0
 
-def class_weights(labels: np.ndarray, n_classes: int, rule: str = "inverse-sqrt") -> Tensor:
+
+def class_weights(labels: np.ndarray, n_classes: int, rule: str = "inverse-sqrt",
+                  empty_weight: float = 1.0) -> Tensor:
     """Cross-entropy weights from the class counts of the seen voxels (255 not counted).
 
     ``"inverse-sqrt"``: ``w_c = min(sqrt(n_max / n_c), 50)``, where ``n_max`` is the count
     of the most frequent class (the empty one, weight 1) and a class with no voxel gets the
-    cap. ``"inverse-log"``: ``w_c = 1 / log(n_c + e)`` (MonoScene-like). The log rule barely
-    separates a class of 10^4 voxels from one of 10^6, so a small network trained with it
-    predicts the ground layer and nothing above it; the square root lets the rare classes
-    pull the argmax (lower precision, much higher recall and mIoU, see docs/demo.md).
+    cap. ``"inverse-frequency"``: ``w_c = min(n_max / n_c, 200)``, the same with the square
+    root left out (rare classes pull much harder). ``"inverse-log"``: ``w_c = 1 / log(n_c +
+    e)`` (MonoScene-like). The log rule barely separates a class of 10^4 voxels from one of
+    10^6, so a small network trained with it predicts the ground layer and nothing above it;
+    the square root lets the rare classes pull the argmax (lower precision, much higher recall
+    and mIoU, see docs/demo.md). ``empty_weight`` then multiplies the empty class's (class 0)
+    weight: above 1 the network says "occupied" less often (precision up, recall down).
 
     Examples
     --------
     >>> labels = np.array([0] * 100 + [1] * 4 + [255])
     >>> [round(w, 3) for w in class_weights(labels, 3).tolist()]
     [1.0, 5.0, 50.0]
+    >>> [round(w, 3) for w in class_weights(labels, 3, "inverse-frequency", 2.0).tolist()]
+    [2.0, 25.0, 200.0]
     >>> [round(w, 3) for w in class_weights(labels, 3, "inverse-log").tolist()]
     [0.216, 0.525, 1.0]
     """
     if rule not in CLASS_WEIGHTINGS:
         raise ValueError(f"rule: expected one of {list(CLASS_WEIGHTINGS)}, got {rule!r}")
+    if isinstance(empty_weight, bool) or not (isinstance(empty_weight, int | float)
+                                              and math.isfinite(empty_weight)
+                                              and empty_weight > 0):
+        raise ValueError(f"empty_weight: expected a positive finite number, got "
+                         f"{empty_weight!r}")
     seen = labels[labels != 255].astype(np.int64)
     counts = np.bincount(seen, minlength=n_classes)[:n_classes].astype(np.float64)
     if rule == "inverse-log":
         weights = 1.0 / np.log(counts + math.e)
     else:
         with np.errstate(divide="ignore"):
-            weights = np.minimum(np.sqrt(counts.max() / counts), MAX_CLASS_WEIGHT)
+            ratio = counts.max() / counts
+        weights = (np.minimum(ratio, MAX_INVERSE_FREQUENCY_WEIGHT) if rule == "inverse-frequency"
+                   else np.minimum(np.sqrt(ratio), MAX_CLASS_WEIGHT))
+    weights[0] *= float(empty_weight)
     return torch.from_numpy(weights).to(torch.float32)
 
 

@@ -355,7 +355,8 @@ def _train(out: Path, config: TrainConfig, tasks, jobs: int, log: _Log, command,
         "depth_hat": frames.depth_hat.numpy(), "sigma_true": frames.sigma_true.numpy(),
         "labels": frames.labels, "visible": frames.visible, "sigma_hat": sigma.numpy(),
         "binary": binary.numpy(), "pgc": pgc.numpy(),
-        "weights": class_weights(frames.labels, N_CLASSES, config.class_weighting).numpy(),
+        "weights": class_weights(frames.labels, N_CLASSES, config.class_weighting,
+                                 config.empty_weight).numpy(),
     }
     context = multiprocessing.get_context("spawn")
     queue = context.Queue()
