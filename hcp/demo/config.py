@@ -224,11 +224,25 @@ class DemoConfig:
     ----------
     n_val : int
         Validation scenes (drawn from the weights' ``data_seed``, distinct from the training
-        scenes); split by scene into calibration and test.
+        scenes); split by scene into calibration and test for the conformal tables.
+    n_table1 : int
+        The first ``n_table1`` validation scenes score Table 1's ablation (every variant of
+        every training seed); at most ``n_val``.
     calibration_fraction : float
         Share of the validation scenes used for calibration (the paper: 30 %).
-    split_seed : int
-        Seeds the calibration / test split of the scenes and the voxel-split check.
+    split_seeds : tuple of int
+        Seeds of the random calibration / test splits (by scene, and the voxel split beside
+        it); every conformal number is the mean ± std over them. The first one's split is
+        the one the detailed sections (by range, trade-off, sweeps, scene) show.
+    families : tuple of str
+        Network families evaluated (:data:`FAMILIES`; the first is the one the detailed
+        sections show and the top-level ``table1``/``table2`` keys of the summary hold).
+    floor_draws : int
+        Monte Carlo draws of the iid floor of CovGap.
+    cache : bool
+        Read and write the scene cache (:mod:`hcp.demo.scenes`).
+    cache_dir : str or None
+        The cache's root (default ``$HCP_CACHE/demo`` or ``~/.cache/hcp/demo``).
     scale : float
         λ of the per-class targets in Table 2 (``α_y = λ × argmax error``).
     scales : tuple of float
@@ -254,12 +268,15 @@ class DemoConfig:
     Examples
     --------
     >>> quick_config().n_val, default_config().n_val
-    (12, 24)
+    (40, 200)
     """
 
-    n_val: int = 24
+    n_val: int = 200
+    n_table1: int = 48
     calibration_fraction: float = 0.3
-    split_seed: int = 0
+    split_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    families: tuple[str, ...] = tuple(FAMILIES)
+    floor_draws: int = 4000
     scale: float = 0.86
     scales: tuple[float, ...] = (0.86, 0.89, 0.92, 0.95, 0.98)
     recall_targets: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 0.9, 0.95)
@@ -269,11 +286,28 @@ class DemoConfig:
     threads: int = 2
     all_seeds: bool = True
     quick: bool = False
+    cache: bool = True
+    cache_dir: str | None = None
 
     def __post_init__(self) -> None:
-        _positive_ints(self, ("threads",))
+        _positive_ints(self, ("threads", "n_table1", "floor_draws"))
         if isinstance(self.n_val, bool) or not isinstance(self.n_val, int) or self.n_val < 2:
             raise ValueError(f"n_val: expected at least 2 validation scenes, got {self.n_val!r}")
+        if self.n_table1 > self.n_val:
+            raise ValueError(f"n_table1: expected at most n_val = {self.n_val} scenes, got "
+                             f"{self.n_table1}")
+        if not self.split_seeds or len(set(self.split_seeds)) != len(self.split_seeds):
+            raise ValueError(f"split_seeds: expected distinct seeds, got {self.split_seeds!r}")
+        for position, seed in enumerate(self.split_seeds):
+            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                raise ValueError(f"split_seeds: entry {position} is {seed!r}, expected an "
+                                 "int >= 0")
+        if not self.families or len(set(self.families)) != len(self.families):
+            raise ValueError(f"families: expected distinct family names, got {self.families!r}")
+        for position, name in enumerate(self.families):
+            if name not in FAMILIES:
+                raise ValueError(f"families: entry {position} is {name!r}, expected one of "
+                                 f"{list(FAMILIES)}")
         n_cal = int(round(self.calibration_fraction * self.n_val))
         if not 0 < n_cal < self.n_val:
             raise ValueError(
@@ -307,11 +341,13 @@ class DemoConfig:
 
 
 def default_config() -> DemoConfig:
-    """The full demo: 24 validation scenes, every shipped training seed evaluated."""
+    """The full demo: 200 validation scenes (Table 1 on the first 48), five split seeds, both
+    families, every shipped training seed evaluated."""
     return DemoConfig()
 
 
 def quick_config() -> DemoConfig:
-    """The ``--quick`` demo: 12 validation scenes, the first seed only, short sweeps."""
-    return DemoConfig(n_val=12, scales=(0.86, 0.98), recall_targets=(0.5, 0.9),
-                      all_seeds=False, quick=True)
+    """The ``--quick`` demo: 40 validation scenes (Table 1 on the first 12), two split seeds,
+    the first training seed only, short sweeps."""
+    return DemoConfig(n_val=40, n_table1=12, split_seeds=(0, 1), scales=(0.86, 0.98),
+                      recall_targets=(0.5, 0.9), floor_draws=2000, all_seeds=False, quick=True)

@@ -17,11 +17,14 @@ from hcp import (
 from hcp.alpha import class_error_rates, marginal_alpha, scaled_error_alpha
 from hcp.metrics import average_set_size, coverage_gap, report
 from hcp.occ.synthetic import CLASS_NAMES
+from hcp.quantile import conformal_ranks
 from hcp.tradeoff import geometric_tradeoff, geometry_scores
 
 __all__ = [
     "VoxelRows",
+    "SceneRows",
     "split_scenes",
+    "iid_covgap_floor",
     "ssc_row",
     "MethodResult",
     "non_vacuous_classes",
@@ -43,9 +46,11 @@ class VoxelRows:
     """Calibration and test rows of one model: probabilities and labels of the seen voxels.
 
     ``test_frames[i]`` is the validation frame of test row block ``i``; ``test_offsets`` has
-    one more entry than ``test_frames`` (rows of block i are ``offsets[i]:offsets[i+1]``).
+    one more entry than ``test_frames`` (rows of block i are ``offsets[i]:offsets[i+1]``);
+    ``calibration_frames`` and ``calibration_offsets`` are the same for the calibration rows.
     ``*_index`` is each row's flat voxel index in its volume, ``*_visible`` whether the input
-    camera sees that voxel (False: occluded, labelled from the drive only).
+    camera sees that voxel (False: occluded, labelled from the drive only). A voxel split has
+    no frames: one block per side.
     """
 
     calibration_probabilities: np.ndarray
@@ -58,6 +63,91 @@ class VoxelRows:
     test_visible: np.ndarray
     test_frames: np.ndarray
     test_offsets: np.ndarray
+    calibration_frames: np.ndarray
+    calibration_offsets: np.ndarray
+
+
+@dataclass
+class SceneRows:
+    """The scored voxels of every validation scene of one model, pooled once and split many
+    times: rows of scene ``i`` are ``offsets[i]:offsets[i+1]``.
+
+    Examples
+    --------
+    >>> rows = SceneRows(np.full((3, 2), 0.5), np.array([0, 1, 1]), np.arange(3),
+    ...                  np.ones(3, bool), np.array([0, 1, 3]))
+    >>> split = rows.split(np.array([1]), np.array([0]))
+    >>> split.calibration_labels.tolist(), split.test_labels.tolist()
+    ([1, 1], [0])
+    """
+
+    probabilities: np.ndarray
+    labels: np.ndarray
+    index: np.ndarray
+    visible: np.ndarray
+    offsets: np.ndarray
+
+    @classmethod
+    def from_parts(cls, parts: dict) -> SceneRows:
+        """Pool per-scene lists ``parts["p" | "y" | "i" | "v"]`` (scene order)."""
+        counts = [len(y) for y in parts["y"]]
+        return cls(np.concatenate(parts["p"]), np.concatenate(parts["y"]),
+                   np.concatenate(parts["i"]), np.concatenate(parts["v"]),
+                   np.concatenate([[0], np.cumsum(counts)]).astype(np.int64))
+
+    def split(self, calibration_scenes: np.ndarray, test_scenes: np.ndarray) -> VoxelRows:
+        """The rows of ``calibration_scenes`` and of ``test_scenes`` (each in scene order)."""
+        counts = np.diff(self.offsets)
+        sides = []
+        for scenes in (np.sort(calibration_scenes), np.sort(test_scenes)):
+            chosen = np.zeros(counts.size, dtype=bool)
+            chosen[scenes] = True
+            mask = np.repeat(chosen, counts)
+            offsets = np.concatenate([[0], np.cumsum(counts[scenes])]).astype(np.int64)
+            sides.append((self.probabilities[mask], self.labels[mask], self.index[mask],
+                          self.visible[mask], scenes.astype(np.int64), offsets))
+        (cp, cy, ci, cv, cf, co), (tp, ty, ti, tv, tf, to) = sides
+        return VoxelRows(cp, cy, ci, cv, tp, ty, ti, tv, tf, to, cf, co)
+
+
+def iid_covgap_floor(calibration_counts, test_counts, alpha, draws: int = 4000,
+                     seed: int = 0, empty_class: int = 0) -> float:
+    """The CovGap an exactly calibrated class-conditional method shows from finite counts alone.
+
+    For class y with n_y calibration and m_y test rows, the coverage of a conformal threshold
+    at level α_y is Beta(k, n_y + 1 − k) with k = ceil((n_y + 1)(1 − α_y)) (1 when k > n_y:
+    the threshold is +inf), and the test coverage is Binomial(m_y, that) / m_y. The floor is
+    the mean, over the classes CovGap averages (occupied, present in the test rows, finite
+    α_y), of E|coverage − (1 − α_y)|, estimated from ``draws`` seeded Monte Carlo draws.
+
+    Examples
+    --------
+    >>> round(iid_covgap_floor([10**6, 10**6], [10**6, 10**6], [0.1, 0.1]), 3)
+    0.0
+    >>> iid_covgap_floor([0, 20], [0, 10], [0.1, 0.1]) > 0.05
+    True
+    """
+    n = np.asarray(calibration_counts, dtype=np.int64)
+    m = np.asarray(test_counts, dtype=np.int64)
+    target = 1.0 - np.asarray(alpha, dtype=np.float64)
+    if not n.shape == m.shape == target.shape or n.ndim != 1:
+        raise ValueError(f"calibration_counts, test_counts, alpha: expected three (K,) arrays, "
+                         f"got shapes {n.shape}, {m.shape}, {target.shape}")
+    if (n < 0).any() or (m < 0).any():
+        raise ValueError("calibration_counts, test_counts: expected counts >= 0")
+    classes = np.flatnonzero((m > 0) & np.isfinite(target) & (np.arange(n.size) != empty_class))
+    if classes.size == 0:
+        return float("nan")
+    n, m, target = n[classes], m[classes], target[classes]
+    ranks = conformal_ranks(n, 1.0 - target)
+    finite = ranks <= n
+    rng = np.random.default_rng([int(seed), 0xF1])
+    # Beta(k, n + 1 - k) where the threshold is finite; coverage 1 where it is +inf
+    a = np.where(finite, ranks, 1).astype(np.float64)
+    b = np.where(finite, n + 1 - ranks, 1).astype(np.float64)
+    covered = np.where(finite, rng.beta(a, b, size=(int(draws), classes.size)), 1.0)
+    observed = rng.binomial(m, covered) / m
+    return float(np.abs(observed - target).mean(axis=0).mean())
 
 
 def split_scenes(n_scenes: int, calibration_fraction: float, seed: int
@@ -156,14 +246,19 @@ def scp_alpha(alpha: np.ndarray, calibration_labels: np.ndarray) -> float:
 def conformal_methods(rows: VoxelRows, alpha: np.ndarray, rare_classes: Sequence[int],
                       rule, epsilon: float, model: str, non_vacuous: Sequence[int],
                       methods: Sequence[str] = ("SCP", "CCCP", "HCP", "HCP even"),
-                      names: dict | None = None) -> tuple[list[MethodResult], dict]:
+                      names: dict | None = None, tables: bool = True
+                      ) -> tuple[list[MethodResult], dict]:
     """Calibrate SCP, CCCP and HCP at per-class targets ``alpha`` and score them on the test.
 
     SCP gets :func:`scp_alpha`; CCCP gets ``alpha`` per class (the empty class's entry
     included); "HCP" gets ``alpha`` with ``rare_classes`` and the occupied-α ``rule`` of the
-    rare classes, "HCP even" the even split ``1 - α_o = sqrt(1 - α_y)``. ``names`` renames
+    rare classes (the estimator's default ``rule="direct"``), "HCP paper" the same with
+    ``rule="paper", unattainable="keep"`` (Algorithm 1), "HCP even" the default rule with the
+    even split ``1 - α_o = sqrt(1 - α_y)``. ``names`` renames
     methods in the results (e.g. ``{"HCP": "HCP*"}``). Returns the results and notes (SCP's
-    α, HCP's unattainable-class warnings, the rare classes used).
+    α, HCP's unattainable-class warnings, the rare classes used). ``tables=False`` keeps
+    only the three numbers of each method (no per-class table, sets or estimator), the same
+    numbers at a fraction of the time and memory.
     """
     names = {} if names is None else names
     cal_p, cal_y = rows.calibration_probabilities, rows.calibration_labels
@@ -183,15 +278,30 @@ def conformal_methods(rows: VoxelRows, alpha: np.ndarray, rare_classes: Sequence
         elif method == "CCCP":
             estimator = ClassConditionalConformalClassifier(alpha=alpha)
         else:
+            paper = {"rule": "paper", "unattainable": "keep"} if method == "HCP paper" else {}
             estimator = HierarchicalConformalClassifier(
                 alpha=alpha, rare_classes=rare,
                 occupied_alpha="even" if method == "HCP even" else rule,
-                geometric_score="kl", epsilon=epsilon)
+                geometric_score="kl", epsilon=epsilon, **paper)
         caught: list[str] = []
         _fit_quietly(estimator, cal_p, cal_y, caught)
         if method == "HCP":
             notes["warnings"].extend(caught)
         sets = estimator.predict_set(test_p)
+        if not tables:
+            counts = np.bincount(test_y, minlength=N_CLASSES)
+            coverage = np.bincount(test_y, weights=sets[np.arange(test_y.size), test_y],
+                                   minlength=N_CLASSES) / np.maximum(counts, 1)
+            present = [c for c in non_vacuous if counts[c] > 0]
+            results.append(MethodResult(
+                name=names.get(method, method), model=model,
+                covgap=coverage_gap(sets, test_y, alpha),
+                covgap_non_vacuous=float(np.mean(np.abs(coverage[present] - (
+                    1 - np.asarray(alpha)[present])))) if present else float("nan"),
+                avgsize=average_set_size(sets), table=pd.DataFrame(), estimator=None,
+                occupied=estimator.predict_occupied(test_p) if method == "HCP" else None))
+            del sets
+            continue
         occupied = estimator.predict_occupied(test_p) if method.startswith("HCP") else None
         table = report(sets, test_y, alpha, occupied=occupied, class_names=CLASS_NAMES)
         table.insert(2, "calibration_support", np.bincount(cal_y, minlength=N_CLASSES))
@@ -214,16 +324,22 @@ def voxel_split_rows(rows: VoxelRows, calibration_fraction: float, seed: int) ->
     split scatters more than a binomial model allows; a voxel split makes calibration and test
     rows exchangeable, the setting of the coverage guarantee.
     """
-    probabilities = np.concatenate([rows.calibration_probabilities, rows.test_probabilities])
-    labels = np.concatenate([rows.calibration_labels, rows.test_labels])
-    index = np.concatenate([rows.calibration_index, rows.test_index])
-    visible = np.concatenate([rows.calibration_visible, rows.test_visible])
-    order = np.random.default_rng([int(seed), 0x70C]).permutation(labels.size)
-    n_cal = int(round(calibration_fraction * labels.size))
-    cal, test = np.sort(order[:n_cal]), np.sort(order[n_cal:])
-    return VoxelRows(probabilities[cal], labels[cal], index[cal], visible[cal],
-                     probabilities[test], labels[test], index[test], visible[test],
-                     np.zeros(0, dtype=np.int64), np.array([0, test.size]))
+    n = rows.calibration_labels.size + rows.test_labels.size
+    order = np.random.default_rng([int(seed), 0x70C]).permutation(n)
+    n_cal = int(round(calibration_fraction * n))
+    cal = np.zeros(n, dtype=bool)
+    cal[order[:n_cal]] = True
+    test = ~cal
+    sides = []
+    for name in ("probabilities", "labels", "index", "visible"):
+        pooled = np.concatenate([getattr(rows, f"calibration_{name}"),
+                                 getattr(rows, f"test_{name}")])
+        sides.append((pooled[cal], pooled[test]))
+        del pooled
+    (cp, tp), (cy, ty), (ci, ti), (cv, tv) = sides
+    return VoxelRows(cp, cy, ci, cv, tp, ty, ti, tv,
+                     np.zeros(0, dtype=np.int64), np.array([0, n - n_cal]),
+                     np.zeros(0, dtype=np.int64), np.array([0, n_cal]))
 
 
 def scale_sweep(rows: VoxelRows, scales: Sequence[float], rare_classes: Sequence[int],

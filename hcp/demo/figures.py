@@ -51,11 +51,35 @@ def bird_eye(labels: np.ndarray, hidden: np.ndarray | None = None) -> np.ndarray
     return image[::-1, ::-1]
 
 
-def plot_tradeoff(table: pd.DataFrame, no_cp: dict, targets, path: Path) -> None:
+#: The paper's Figure 4 claim (α-OCC, Section 4.3), printed on our figure beside our numbers.
+PAPER_CLAIM = "+45 % person occupied recall for −3.4 % IoU (VoxFormer, SemanticKITTI)"
+
+
+def claim_text(claim: dict, family: str) -> str:
+    """Our counterpart of :data:`PAPER_CLAIM` from ``summary["figure4"][family]``.
+
+    Examples
+    --------
+    >>> print(claim_text({"person_recall_gain_pct": 12.0, "person_recall_gain_pct_std": 1.0,
+    ...                   "iou_change_pct": -2.0, "iou_change_pct_std": 0.5}, "default"))
+    ours: +12.0 ± 1.0 % person occupied recall for -2.0 ± 0.5 % IoU (default family, KL gate at α_o)
+    """
+    def value(key: str) -> str:
+        mean, std = claim.get(key, float("nan")), claim.get(f"{key}_std", float("nan"))
+        spread = f" ± {std:.1f}" if std is not None and np.isfinite(std) else ""
+        return f"{mean:+.1f}{spread}" if mean is not None and np.isfinite(mean) else "n/a"
+
+    return (f"ours: {value('person_recall_gain_pct')} % person occupied recall for "
+            f"{value('iou_change_pct')} % IoU ({family} family, KL gate at α_o)")
+
+
+def plot_tradeoff(table: pd.DataFrame, no_cp: dict, targets, path: Path,
+                  claim: dict | None = None, family: str = "default") -> None:
     """Figure 4: geometry IoU vs occupied recall, one panel per (model, rare class).
 
     Dotted vertical lines are the target recalls; the star is the argmax without CP; the
-    ringed point is the KL curve's highest IoU.
+    ringed point is the KL curve's highest IoU. The paper's claim and ours (``claim``, from
+    ``summary["figure4"][family]``) are printed under the panels.
     """
     models = list(dict.fromkeys(table["model"])) if len(table) else []
     classes = list(dict.fromkeys(table["rare_class"])) if len(table) else []
@@ -83,8 +107,13 @@ def plot_tradeoff(table: pd.DataFrame, no_cp: dict, targets, path: Path) -> None
                         label=f"argmax (no CP): recall {100 * recall:.0f} %")
             ax.legend(frameon=False, fontsize=7.5, loc="best")
     fig.suptitle("Figure 4 analogue: geometry IoU against the rare class's occupied recall "
-                 "(dotted: target recalls)", fontsize=10)
-    fig.tight_layout()
+                 f"(dotted: target recalls; {family} family)", fontsize=10)
+    note = f"paper: {PAPER_CLAIM}"
+    if claim is not None:
+        note += "\n" + claim_text(claim, family)
+    fig.text(0.5, 0.01, note, ha="center", va="bottom", fontsize=8.5,
+             bbox={"boxstyle": "round", "facecolor": "0.95", "edgecolor": "0.6"})
+    fig.tight_layout(rect=(0, 0.09 if n_rows == 1 else 0.05, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

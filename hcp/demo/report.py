@@ -2,21 +2,26 @@
 
 :class:`ReportWriter` gets one call per stage of the pipeline; each call writes that stage's
 CSV tables and rewrites ``report.md`` with every section finished so far, so an interrupted
-or still running demo leaves a readable report of what it has done.
+or still running demo leaves a readable report of what it has done. The prose lives in
+``report_templates.md`` (named blocks with ``{field}`` slots); this module only computes the
+fields.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import platform
+import re
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import torch
 
-from hcp.alpha import even_occupied_alpha
 from hcp.demo.config import RARE_CLASSES, VARIANTS, DemoConfig
+from hcp.demo.figures import PAPER_CLAIM
 from hcp.occ.synthetic import (
     CLASS_NAMES,
     SEMANTIC_KITTI_OCCUPIED_SHARE,
@@ -24,9 +29,30 @@ from hcp.occ.synthetic import (
     occupied_share,
 )
 
-__all__ = ["concat", "markdown_table", "mean_std_table", "ReportWriter", "summary_text"]
+__all__ = ["concat", "markdown_table", "mean_std_table", "ReportWriter", "summary_text",
+           "template"]
 
 _METRICS = ("IoU", "Precision", "Recall", "mIoU")
+#: Headroom below this share of CCCP's set entries outside the gate counts as "near zero".
+SMALL_HEADROOM = 0.02
+
+
+@functools.cache
+def _templates() -> dict[str, str]:
+    text = resources.files("hcp.demo").joinpath("report_templates.md").read_text("utf-8")
+    parts = re.split(r"^<!-- ([a-z0-9_]+) -->\n", text, flags=re.MULTILINE)
+    return {name: body.strip("\n") for name, body in zip(parts[1::2], parts[2::2], strict=True)}
+
+
+def template(name: str, **fields) -> str:
+    """The report snippet ``name`` of ``report_templates.md`` filled with ``fields``.
+
+    Examples
+    --------
+    >>> template("headroom_small").startswith("near zero")
+    True
+    """
+    return _templates()[name].format(**fields)
 
 
 def concat(frames: list[pd.DataFrame]) -> pd.DataFrame:
@@ -60,14 +86,17 @@ def markdown_table(frame: pd.DataFrame, digits: int = 2) -> str:
     return "\n".join([header, rule, *body])
 
 
-def _mean_std(values: np.ndarray, digits: int) -> str:
+def _mean_std(values, digits: int) -> str:
     values = np.asarray(values, dtype=np.float64)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return "–"
     if values.size == 1:
         return f"{values[0]:.{digits}f}"
     return f"{values.mean():.{digits}f} ± {values.std(ddof=1):.{digits}f}"
 
 
-def mean_std_table(frame: pd.DataFrame, by: str, columns, digits: int = 2) -> pd.DataFrame:
+def mean_std_table(frame: pd.DataFrame, by, columns, digits: int = 2) -> pd.DataFrame:
     """Per group of ``by`` (in order of appearance): "mean ± std" of each column over rows.
 
     The std is the sample standard deviation (ddof 1); a single row gives its value alone.
@@ -78,33 +107,67 @@ def mean_std_table(frame: pd.DataFrame, by: str, columns, digits: int = 2) -> pd
     >>> mean_std_table(frame, "m", ["x"], 1).values.tolist()
     [['a', '2.0 ± 1.4'], ['b', '2.0']]
     """
+    keys = [by] if isinstance(by, str) else list(by)
     records = []
-    for key, part in frame.groupby(by, sort=False):
-        records.append({by: key, **{c: _mean_std(part[c].to_numpy(), digits) for c in columns}})
+    for key, part in frame.groupby(keys, sort=False):
+        key = key if isinstance(key, tuple) else (key,)
+        records.append({**dict(zip(keys, key, strict=True)),
+                        **{c: _mean_std(part[c].to_numpy(), digits) for c in columns}})
     return pd.DataFrame(records)
 
 
-def _names(classes) -> str:
-    return ", ".join(CLASS_NAMES[c] for c in classes) if len(classes) else "none"
+def _ms(entry: dict, field: str, digits: int = 3) -> str:
+    """"mean ± std" of a summary entry's ``field`` (``field_std`` beside it)."""
+    mean, std = entry.get(field), entry.get(f"{field}_std")
+    if mean is None or not np.isfinite(mean):
+        return "–"
+    if std is None or not np.isfinite(std):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
 def _percent(x: float) -> str:
     return f"{100 * x:.1f} %"
 
 
+def _names(classes) -> str:
+    return ", ".join(CLASS_NAMES[c] for c in classes) if len(classes) else "none"
+
+
+def _paired_change(table2: dict, key: str, reference: str) -> tuple[float, float, int]:
+    """Mean and std over split seeds of 100 (AvgSize[key] − AvgSize[reference]) / reference."""
+    new = np.asarray(table2[key]["per_seed"]["AvgSize"], dtype=np.float64)
+    old = np.asarray(table2[reference]["per_seed"]["AvgSize"], dtype=np.float64)
+    change = 100 * (new - old) / old
+    return float(change.mean()), float(change.std(ddof=1)) if change.size > 1 else math.nan, \
+        change.size
+
+
+def _signed(mean: float, std: float) -> str:
+    return f"{mean:+.2f}" + (f" ± {std:.2f}" if math.isfinite(std) else "")
+
+
+def _beyond_noise(mean: float, std: float, n: int, least: float = 0.0) -> bool:
+    spread = 2 * std / math.sqrt(n) if math.isfinite(std) else 0.0
+    return abs(mean) > max(spread, least)
+
+
 class ReportWriter:
     """Builds ``report.md`` section by section and writes the CSVs of each stage."""
 
-    _ORDER = ("world", "sigma", "table1", "table2", "range", "tradeoff", "sweep", "scene",
-              "training", "run")
+    _ORDER = ("summary", "world", "sigma", "table1", "table2", "range", "tradeoff", "sweep",
+              "scene", "risk", "tree", "training", "run")
 
-    def __init__(self, out: Path, config: DemoConfig, shipped) -> None:
+    def __init__(self, out: Path, config: DemoConfig, weights: dict) -> None:
         self.out = Path(out)
         self.config = config
-        self.shipped = shipped
-        self.train = shipped.config
-        self.sections: dict[str, list[str]] = {}
-        self.summary: dict = {}
+        self.weights = weights
+        self.first = next(iter(weights))
+        self.train = weights[self.first].config
+        self.sections: dict[str, str] = {}
+        self.summary: dict = {"families": {f: {} for f in weights},
+                              "split_seeds": list(config.split_seeds),
+                              "n_table1": config.n_table1}
         self.files: list[str] = []
 
     # -- plumbing ---------------------------------------------------------------------------
@@ -112,328 +175,237 @@ class ReportWriter:
         frame.to_csv(self.out / name, index=False)
         self.files.append(name)
 
-    def _set(self, key: str, lines: list[str]) -> None:
-        self.sections[key] = lines
+    def _set(self, key: str, text: str) -> None:
+        self.sections[key] = text
         self._write()
 
     def _write(self) -> None:
-        meta = self.shipped.meta
-        dirty = " (with uncommitted changes)" if meta.get("dirty") else ""
-        head = [
-            "# α-OCC end-to-end demo on a synthetic driving world",
-            "",
-            "Depth uncertainty → probabilistic voxels → camera-based occupancy networks with and "
-            "without Depth-UP → SCP / CCCP / HCP on their outputs, on scenes generated by "
-            "`hcp.occ.synthetic` (nothing is downloaded). Every number below was measured in "
-            "this run from the trained weights in "
-            f"`{self._weights_label()}` (trained by `{meta.get('command', '?')}` at commit "
-            f"`{str(meta.get('commit', 'unknown'))[:12]}`{dirty}); the world was not tuned "
-            "towards the paper's claims, and the report says what comes out, including where "
-            "HCP or Depth-UP does not help.",
-            "",
-        ]
         from hcp.demo.training import world_fingerprint
 
-        if meta.get("world") != world_fingerprint():
-            head += [
-                "> **Warning**: the synthetic world's code (`hcp/occ/synthetic`) differs from the "
-                "one these weights were trained on, so the networks may not fit the scenes "
-                "generated here. Retrain with `hcp demo train --out DIR` and run "
-                "`hcp demo --weights DIR`.",
-                "",
-            ]
-        body = [line for key in self._ORDER for line in self.sections.get(key, [])]
-        (self.out / "report.md").write_text("\n".join(head + body) + "\n", encoding="utf-8")
+        parts = [template("head", weights=self._provenance())]
+        stale = [f for f, w in self.weights.items() if w.meta.get("world") != world_fingerprint()]
+        if stale:
+            parts.append(template("stale", families=", ".join(stale)))
+        parts += [self.sections[key] for key in self._ORDER if key in self.sections]
+        (self.out / "report.md").write_text("\n\n".join(parts) + "\n", encoding="utf-8")
 
-    def _weights_label(self) -> str:
+    def _provenance(self) -> str:
+        items = []
+        for family, shipped in self.weights.items():
+            meta = shipped.meta
+            dirty = ", with uncommitted changes" if meta.get("dirty") else ""
+            items.append(f"{family}: `{self._label(shipped)}`, trained by "
+                         f"`{meta.get('command', '?')}` at commit "
+                         f"`{str(meta.get('commit', 'unknown'))[:12]}`{dirty}")
+        return "; ".join(items)
+
+    @staticmethod
+    def _label(shipped) -> str:
         from hcp.demo.training import default_weights_dir
 
-        folder = Path(self.shipped.folder).resolve()
-        return "hcp/demo/weights (shipped)" if folder == default_weights_dir() else str(folder)
+        folder = Path(shipped.folder).resolve()
+        shipped_root = default_weights_dir()
+        if folder == shipped_root or folder.parent == shipped_root:
+            return "hcp/demo/weights" + ("" if folder == shipped_root else f"/{folder.name}")
+        return str(folder)
+
+    def _family(self, family: str) -> dict:
+        return self.summary["families"][family]
 
     # -- stages -----------------------------------------------------------------------------
-    def world(self, val, calibration_scenes, test_scenes, occluded_fraction: float) -> None:
+    def world(self, scenes, calibration_scenes, test_scenes, occluded_fraction: float) -> None:
         """The world, the labelling protocol and the scene split."""
-        train = self.train
-        shape = train.grid_shape
-        scored = val.labels != 255
-        occupied = scored & (val.labels != 0)
+        train, shape = self.train, self.train.grid_shape
+        scored = scenes.labels != 255
+        occupied = scored & (scenes.labels != 0)
         self.summary.update(occluded_fraction=occluded_fraction,
                             scored_fraction=float(scored.mean()),
                             occupied_fraction=float(occupied.sum() / scored.sum()))
-        share = occupied_share(val.labels)
+        share = occupied_share(scenes.labels)
         self.summary["world"] = {"occupied_share": share,
                                  "semantic_kitti_occupied_share": SEMANTIC_KITTI_OCCUPIED_SHARE}
         ours, theirs = group_share(share), group_share(SEMANTIC_KITTI_OCCUPIED_SHARE)
-        groups = "; ".join(f"{group} {_percent(ours[group])} ({_percent(theirs[group])})"
-                           for group in ours)
-        camera_w = int(round(1241 / train.downscale))
-        camera_h = int(round(376 / train.downscale))
-        self._set("world", [
-            "## The world and the protocol",
-            "",
-            f"* **Scenes**: procedural SemanticKITTI-like streets (`hcp.occ.synthetic`): road, "
-            "sidewalks, buildings, vegetation, parked and moving vehicles, persons and "
-            f"bicyclists, with SemanticKITTI's 20 classes. Volume 51.2 × 51.2 × 6.4 m at "
-            f"{train.voxel_size:g} m → {shape[0]} × {shape[1]} × {shape[2]} voxels (SemanticKITTI "
-            f"uses 0.2 m; the coarser grid keeps training on 2 CPU cores feasible); KITTI camera "
-            f"downscaled {train.downscale:g}× → {camera_w} × {camera_h} pixels.",
-            "* **Labels follow SemanticKITTI's protocol**: a voxel is labelled when it is "
-            "observed from any pose along the drive; voxels never observed are invalid (255) and "
-            "never scored or calibrated on. The networks see only the current frame, so they "
-            "must complete what the input camera cannot see. In this run "
-            f"**{_percent(occluded_fraction)} of the scored voxels are hidden from the input "
-            f"camera** (`occluded_fraction` in `summary.json`); {_percent(float(scored.mean()))} "
-            f"of the volume is scored, and {_percent(self.summary['occupied_fraction'])} of the "
-            "scored voxels are occupied.",
-            "* **Occupied classes** (share of the labelled occupied voxels in these scenes, "
-            f"SemanticKITTI's training set in brackets): {groups}. Per class: "
-            "`summary.json[\"world\"][\"occupied_share\"]`.",
-            f"* **Split**: {len(val)} validation scenes (distinct from the "
-            f"{train.n_train} training scenes), split by scene into {len(calibration_scenes)} "
-            f"calibration and {len(test_scenes)} test scenes (the paper: 30 % / 70 % of "
-            "SemanticKITTI's validation set).",
-            "",
-        ])
+        self.n_cal, self.n_test = len(calibration_scenes), len(test_scenes)
+        self.cached = scenes.cached
+        self._set("world", template(
+            "world", voxel_size=f"{train.voxel_size:g}", grid=" × ".join(map(str, shape)),
+            downscale=f"{train.downscale:g}",
+            camera=f"{round(1241 / train.downscale)} × {round(376 / train.downscale)}",
+            occluded=_percent(occluded_fraction), scored=_percent(float(scored.mean())),
+            occupied=_percent(self.summary["occupied_fraction"]),
+            groups="; ".join(f"{g} {_percent(ours[g])} ({_percent(theirs[g])})" for g in ours),
+            n_val=len(scenes), n_train=train.n_train, cached=scenes.cached,
+            n_table1=self.config.n_table1, n_cal=self.n_cal, n_test=self.n_test,
+            split_seeds=list(self.config.split_seeds)))
 
     def sigma(self, stats: dict) -> None:
-        """Section 1: the σ̂ head."""
-        frame = pd.DataFrame([stats])
+        """Section 1: each family's σ̂ head."""
+        frame = pd.DataFrame([{"family": f, **s} for f, s in stats.items()])
         self._csv(frame, "sigma_head.csv")
-        self.summary["sigma"] = {k: float(v) for k, v in stats.items()}
-        self._set("sigma", [
-            "## 1. Depth uncertainty (direct modeling)",
-            "",
-            "The frozen depth network is the world's `DepthErrorModel`: it hands over d̂. The σ̂ "
-            "head (`DepthStdHead`, inputs RGB, d̂ and 1/d̂) was trained with the Gaussian KL loss "
-            "(`fit_std_head`) on the training scenes; here it is evaluated on the validation "
-            "pixels with a hit, against the best constant σ and the error model's true σ (the "
-            "floor). `z_std` is the std of (d − d̂)/σ̂ (1 = calibrated), `corr` the correlation "
-            "of σ̂ with the true σ.",
-            "",
-            markdown_table(frame, 3),
-            "",
-        ])
+        self.summary["sigma"] = {k: float(v) for k, v in stats[self.first].items()}
+        for family, values in stats.items():
+            self._family(family)["sigma"] = {k: float(v) for k, v in values.items()}
+        self._set("sigma", template("sigma", table=markdown_table(frame, 3)))
 
-    def table1(self, rows: list[dict], seeds: list[int]) -> None:
-        """Section 2: SSC accuracy of the four variants, mean ± std over training seeds."""
-        flat = pd.DataFrame([{k: v for k, v in r.items() if k != "by_range"} for r in rows])
+    def table1(self, rows: dict) -> None:
+        """Section 2: SSC accuracy of every family's variants, mean ± std over training seeds."""
+        flat = pd.DataFrame([{"family": f, **{k: v for k, v in r.items() if k != "by_range"}}
+                             for f, family_rows in rows.items() for r in family_rows])
         self._csv(flat, "table1_ssc_per_seed.csv")
-        order = [name for name, _, _ in VARIANTS]
-        headline = mean_std_table(flat, "model", [*_METRICS, "occluded_iou"], 2)
+        headline = mean_std_table(flat, ["family", "model"], [*_METRICS, "occluded_iou"], 2)
         flags = {name: (pgc, pss) for name, pgc, pss in VARIANTS}
-        headline.insert(1, "PGC", [flags[m][0] for m in headline["model"]])
-        headline.insert(2, "PSS", [flags[m][1] for m in headline["model"]])
+        headline.insert(2, "PGC", [flags[m][0] for m in headline["model"]])
+        headline.insert(3, "PSS", [flags[m][1] for m in headline["model"]])
         headline = headline.rename(columns={"occluded_iou": "IoU (occluded voxels)"})
         self._csv(headline, "table1_ssc.csv")
-        range_records = []
-        for r in rows:
-            for distance, values in r["by_range"].items():
-                range_records.append({"seed": r["seed"], "model": r["model"],
-                                      "range_m": distance, **values})
-        by_range = pd.DataFrame(range_records)
+        by_range = pd.DataFrame([{"family": f, "seed": r["seed"], "model": r["model"],
+                                  "range_m": d, **v} for f, family_rows in rows.items()
+                                 for r in family_rows for d, v in r["by_range"].items()])
         self._csv(by_range, "table1_by_range.csv")
-        range_view = []
-        for (model, distance), part in by_range.groupby(["model", "range_m"], sort=False):
-            range_view.append({"model": model, "range (m)": f"{distance:g}",
-                               **{k: _mean_std(part[k].to_numpy(), 2)
-                                  for k in ("iou", "precision", "recall", "miou")}})
-        range_frame = pd.DataFrame(range_view).rename(columns={
-            "iou": "IoU", "precision": "Precision", "recall": "Recall", "miou": "mIoU"})
-        per_class = flat.groupby("model", sort=False)[list(CLASS_NAMES[1:])].mean().T
-        per_class = per_class[order].reset_index().rename(columns={"index": "class"})
+        ranges = mean_std_table(by_range, ["family", "model", "range_m"],
+                                ["iou", "precision", "recall", "miou"], 2).rename(columns={
+            "range_m": "range (m)", "iou": "IoU", "precision": "Precision", "recall": "Recall",
+            "miou": "mIoU"})
+        per_class = flat.groupby(["family", "model"], sort=False)[list(CLASS_NAMES[1:])].mean()
+        per_class = per_class.T.reset_index().rename(columns={"index": "class"})
+        per_class.columns = ["class"] + [f"{f}/{m}" for f, m in per_class.columns[1:]]
+        verdicts = []
+        for family, part in flat.groupby("family", sort=False):
+            summary = {}
+            for model, group in part.groupby("model", sort=False):
+                summary[model] = {k: float(group[k].mean()) for k in _METRICS}
+                summary[model].update({f"{k}_std": float(group[k].std(ddof=1))
+                                       if len(group) > 1 else float("nan") for k in _METRICS})
+                summary[model]["per_seed"] = {str(int(s)): {k: float(r[k]) for k in _METRICS}
+                                              for s, (_, r) in zip(group["seed"],
+                                                                   group.iterrows(),
+                                                                   strict=True)}
+            self._family(family)["table1"] = summary
+            self._family(family)["seeds"] = sorted(set(int(s) for s in part["seed"]))
+            verdicts.append(self._depth_up_verdict(family, part))
+        self.summary["table1"] = self._family(self.first)["table1"]
+        self.summary["seeds"] = [int(s) for s in dict.fromkeys(
+            flat[flat["family"] == self.first]["seed"])]
+        n_seeds = len(self.summary["seeds"])
+        spread = (f"mean ± std over the {n_seeds} training seeds (sample std)" if n_seeds > 1
+                  else "one training seed; run without `--quick` for the spread over seeds")
+        self._set("table1", template(
+            "table1", n_table1=self.config.n_table1, spread=spread,
+            table=markdown_table(headline), verdicts="\n".join(verdicts),
+            ranges=markdown_table(ranges), per_class=markdown_table(per_class, 1)))
 
-        summary = {}
-        for model, part in flat.groupby("model", sort=False):
-            summary[model] = {k: float(part[k].mean()) for k in _METRICS}
-            summary[model].update({f"{k}_std": float(part[k].std(ddof=1)) if len(part) > 1
-                                   else float("nan") for k in _METRICS})
-            summary[model]["per_seed"] = {str(int(s)): {k: float(v) for k, v in zip(
-                _METRICS, row, strict=True)} for s, row in zip(
-                part["seed"], part[list(_METRICS)].to_numpy(), strict=True)}
-        self.summary["table1"] = summary
-        self.summary["seeds"] = [int(s) for s in seeds]
-        spread = (f"mean ± std over the {len(seeds)} training seeds {seeds} (sample std)"
-                  if len(seeds) > 1 else
-                  f"one training seed ({seeds[0]}); run without `--quick` for the spread over "
-                  "every shipped seed")
-        self._set("table1", [
-            "## 2. Table 1 analogue: SSC accuracy, base vs Depth-UP, and the ablation",
-            "",
-            "Geometry IoU / precision / recall (occupied vs empty) and mIoU over the 19 semantic "
-            "classes, in %, accumulated over all validation scenes (`SSCMetrics`), "
-            f"{spread}. Every variant has the same architecture, training scenes, crops and "
-            f"step budget ({self.train.steps} AdamW steps of {self.train.batch} crops); PGC "
-            "replaces the binary grid of d̂ by the probabilistic grid of (d̂, σ̂), PSS adds the "
-            "depth-feature encoder on (d̂, σ̂). \"IoU (occluded voxels)\" scores only the voxels "
-            "the input camera cannot see.",
-            "",
-            markdown_table(headline),
-            "",
-            self._depth_up_verdict(flat, seeds),
-            "",
-            "By range (VoxFormer's crops: the first r metres ahead, a lateral band of width r; "
-            "`SSCMetrics(..., ranges=...)`; `table1_by_range.csv`):",
-            "",
-            markdown_table(range_frame),
-            "",
-            "Per-class IoU (%, mean over seeds; per seed in `table1_ssc_per_seed.csv`):",
-            "",
-            markdown_table(per_class, 1),
-            "",
-        ])
-
-    def _depth_up_verdict(self, flat: pd.DataFrame, seeds: list[int]) -> str:
+    def _depth_up_verdict(self, family: str, flat: pd.DataFrame) -> str:
         base = flat[flat["model"] == "base"].set_index("seed")
         full = flat[flat["model"] == "depth-up"].set_index("seed")
-        parts, better, worse = [], 0, 0
+        parts, moves = [], []
         for metric in ("IoU", "mIoU"):
             difference = (full[metric] - base[metric]).to_numpy()
-            mean = float(difference.mean())
-            if len(difference) > 1:
-                std = float(difference.std(ddof=1))
-                parts.append(f"{metric} {mean:+.2f} ± {std:.2f} points")
-                if mean > 2 * std / math.sqrt(len(difference)):
-                    better += 1
-                elif mean < -2 * std / math.sqrt(len(difference)):
-                    worse += 1
-            else:
-                parts.append(f"{metric} {mean:+.2f} points")
-        text = ("**What Depth-UP does on this world**: against the base model, "
-                + ", ".join(parts) + " (Depth-UP − base per seed, mean ± std). ")
-        if len(seeds) < 2:
-            return text + "With one seed there is no spread to judge the difference by."
-        if better == 2:
-            return text + ("Both improvements exceed twice their standard error over seeds: "
-                           "propagating σ̂ helps here, as in the paper's Table 1.")
-        if better == 1 and worse == 0:
-            return text + ("One of the two improves beyond twice its standard error over "
-                           "seeds, the other does not move beyond the seed-to-seed spread.")
-        if worse:
-            return text + ("Depth-UP is worse than the base model beyond the seed-to-seed "
-                           "spread on at least one of the two: on this world propagating σ̂ "
-                           "does not help.")
-        return text + ("Neither difference exceeds twice its standard error over seeds: on "
-                       "this world Depth-UP does not measurably change the accuracy.")
-
-    def table2(self, results, notes: dict, alphas: dict, non_vacuous: dict, voxel_split,
-               base_rows) -> None:
-        """Section 3: SCP / CCCP / HCP, the rules (b) (c) (d) stated, HCP vs CCCP."""
-        config = self.config
-        cp = pd.DataFrame([{"model": r.model, "method": r.name, "CovGap": r.covgap,
-                            "CovGap (non-vacuous)": r.covgap_non_vacuous,
-                            "AvgSize": r.avgsize} for r in results])
-        self._csv(cp, "table2_cp.csv")
-        coverage = _class_coverage_frame(results)
-        self._csv(coverage, "table2_class_coverage.csv")
-        self._csv(_class_coverage_frame([voxel_split]), "table2_voxel_split_coverage.csv")
-        alpha_frame = pd.DataFrame({"class_id": np.arange(len(CLASS_NAMES)),
-                                    "class": CLASS_NAMES, "alpha_base": alphas["base"],
-                                    "alpha_depth_up": alphas["depth-up"]})
-        self._csv(alpha_frame, "table2_alpha.csv")
-        base = {r.name: r for r in results if r.model == "base"}
-        hcp, cccp = base["HCP"], base["CCCP"]
-        # the occupied part of the sets (CCCP's sets may hold empty, HCP's flagged ones never)
-        agree = np.all(hcp.sets[:, 1:] == cccp.sets[:, 1:], axis=1)
-        same = float(agree.mean())
-        gate_empty = float((~agree & ~hcp.occupied).sum() / max(1, (~agree).sum()))
-        flagged = float(hcp.occupied.mean())
-        occupied_share = float((base_rows.test_labels != 0).mean())
-        table = hcp.table
-        others = [c for c in range(1, len(CLASS_NAMES)) if c not in RARE_CLASSES
-                  and table["calibration_support"].iloc[c] > 0]
-        plug_in = table["occupied_alpha"].iloc[others].to_numpy(dtype=np.float64)
-        rare = notes["base"]["rare_classes"]
-        rare_alpha = alphas["base"][rare]
-        even = even_occupied_alpha(rare_alpha)
-        rule = config.occupied_alpha_rule
-        if rule == "even":
-            rule_text = "the **even split** 1 − α_o = sqrt(1 − α_y)"
+            std = float(difference.std(ddof=1)) if len(difference) > 1 else math.nan
+            parts.append(f"{metric} {_signed(float(difference.mean()), std)} points")
+            moves.append(np.sign(difference.mean()) if len(difference) > 1 and _beyond_noise(
+                float(difference.mean()), std, len(difference)) else 0)
+        if len(base) < 2:
+            verdict = "With one seed there is no spread to judge the difference by."
+        elif all(m > 0 for m in moves):
+            verdict = "Both gains exceed twice their standard error: Depth-UP helps here."
+        elif any(m < 0 for m in moves):
+            verdict = "Depth-UP is worse beyond the seed spread on at least one of the two."
+        elif any(m > 0 for m in moves):
+            verdict = "One gain exceeds twice its standard error; the other is within noise."
         else:
-            rule_text = (f"**α_o = {rule:g}** for each rare class (the estimator's default: the "
-                         f"gate keeps {1 - float(rule):.0%} of each rare class's voxels)")
-        self.summary.update(
-            table2={f"{r.model}/{r.name}": {"CovGap": float(r.covgap),
-                                            "CovGap_non_vacuous": float(r.covgap_non_vacuous),
-                                            "AvgSize": float(r.avgsize)} for r in results},
-            scp_alpha={k: float(v["scp_alpha"]) for k, v in notes.items() if k != "depth-up*"},
-            non_vacuous_classes={k: [CLASS_NAMES[c] for c in v] for k, v in non_vacuous.items()},
-            hcp_equals_cccp=same, hcp_flagged=flagged,
-            voxel_split_hcp={"CovGap": float(voxel_split.covgap),
-                             "AvgSize": float(voxel_split.avgsize)})
-        vacuous = [c for c in range(1, len(CLASS_NAMES)) if c not in non_vacuous["base"]
-                   and table["support"].iloc[c] > 0]
-        warnings_text = sorted(set(notes["base"]["warnings"]))
-        lines = [
-            "## 3. Table 2 analogue: SCP, CCCP and HCP",
-            "",
-            "The rules, as the paper leaves them open:",
-            "",
-            f"* **Targets**: α_y = λ × (the model's argmax error rate on class y over the "
-            f"calibration voxels), λ = {config.scale}, floored at 1e-4 (`scaled_error_alpha`), for "
-            "every class including empty. \"HCP*\" is HCP on the Depth-UP model at the **base** "
-            "model's α (the paper's \"Ours*\"); the Depth-UP block's methods use its own α.",
-            "* **SCP's single α (rule b)**: SCP calibrates on every voxel, so its α is averaged "
-            "over the same population — Σ_y π_y α_y over **all** classes with their calibration "
-            "frequencies π_y, the empty class's own λ-target included (`marginal_alpha`): "
-            f"α = {notes['base']['scp_alpha']:.4f} (base), {notes['depth-up']['scp_alpha']:.4f} "
-            "(Depth-UP). (An average over the occupied classes only, applied to a population "
-            f"that is {_percent(1 - occupied_share)} empty, would make SCP predict {{empty}} "
-            "nearly everywhere.)",
-            f"* **HCP's gate (rule c)**: rare classes {_names(rare)}, KL geometric score "
-            f"(ε = {config.epsilon:g}); {rule_text}. Every other occupied class gets its "
-            "calibration miss rate through the gate as α_o (Algorithm 1) and "
-            "α_s = 1 − (1 − α_y)/(1 − α_o) (Proposition 1). \"HCP even\" is the same with the even "
-            "split for the rare classes: α_o = "
-            + ", ".join(f"{CLASS_NAMES[c]} {a:.3f}" for c, a in zip(rare, even, strict=True))
-            + " (from α_y = "
-            + ", ".join(f"{CLASS_NAMES[c]} {a:.3f}" for c, a in zip(rare, rare_alpha,
-                                                                   strict=True)) + ").",
-            "* **CovGap (rule d)**: the paper's CovGap averages |c_y − (1 − α_y)| over every "
-            "occupied class present in the test voxels. A class the network never gets right on "
-            f"calibration has α_y = λ = {config.scale} (target coverage {1 - config.scale:.2f}), a "
-            "vacuous target; \"CovGap (non-vacuous)\" averages over the other classes only. "
-            f"Base model, non-vacuous: {_names(non_vacuous['base'])}; vacuous: "
-            f"{_names(vacuous)}. Depth-UP, non-vacuous: {_names(non_vacuous['depth-up'])}.",
-            "* **AvgSize**: mean over all test voxels of |C(x) \\ {empty}|.",
-            "",
-            markdown_table(cp, 3),
-            "",
-        ]
-        if warnings_text:
-            lines += ["HCP (base) reported these targets as unattainable through its gate "
-                      "(their coverage is capped by the gate's occupied recall):", ""]
-            lines += [f"* {w}" for w in warnings_text]
-            lines.append("")
-        lines += [
-            f"**When is HCP ≈ CCCP?** On the base model the gate flags {_percent(flagged)} of "
-            f"the test voxels as occupied ({_percent(occupied_share)} are), and HCP's set of "
-            f"occupied classes equals CCCP's on **{_percent(same)} of the test voxels**. The "
-            "plug-in α_o of the non-rare "
-            f"classes ranges {np.nanmin(plug_in):.3f} – {np.nanmax(plug_in):.3f} (median "
-            f"{np.nanmedian(plug_in):.3f}). " + _hcp_vs_cccp_text(same, gate_empty,
-                                                                 float(np.nanmedian(plug_in))),
-            "",
-            "Per-class coverage of HCP on the base model (test voxels):",
-            "",
-            markdown_table(_coverage_view(coverage, "base", "HCP"), 3),
-            "",
-            "and of CCCP:",
-            "",
-            markdown_table(_coverage_view(coverage, "base", "CCCP"), 3),
-            "",
-            "All methods and classes: `table2_class_coverage.csv`; the targets: "
-            "`table2_alpha.csv`.",
-            "",
-            "Voxels of one scene are correlated (one truck is many voxels), so a class's coverage "
-            "on a scene split scatters around its target more than a binomial model of "
-            "independent voxels allows, for CCCP and HCP alike. The guarantee is for "
-            "exchangeable calibration and test rows; the same voxels split at random **by "
-            f"voxel** (30 % / 70 %) give HCP on the base model CovGap {voxel_split.covgap:.3f}, "
-            f"AvgSize {voxel_split.avgsize:.3f} (`table2_voxel_split_coverage.csv`).",
-            "",
-        ]
-        self._set("table2", lines)
+            verdict = "Neither difference exceeds twice its standard error over seeds."
+        return template("depth_up_verdict", family=family, differences=", ".join(parts),
+                        verdict=verdict)
+
+    def table2(self, conformal: dict) -> None:
+        """Section 3: headroom, then SCP / CCCP / HCP per family, scene and voxel split."""
+        config = self.config
+        cp_rows, split_rows, coverage, voxel_coverage, alpha_rows, blocks = [], [], [], [], [], []
+        for family, result in conformal.items():
+            first = result["first"]
+            for key, entry in result["table2"].items():
+                model, method = key.split("/", 1)
+                cp_rows.append({"family": family, "model": model, "method": method,
+                                **{k: entry[k] for k in ("CovGap", "CovGap_std",
+                                                         "CovGap_non_vacuous", "AvgSize",
+                                                         "AvgSize_std")}})
+            for record in result["per_seed"]:
+                for split, block in (("scene", "table2"), ("voxel", "voxel_split")):
+                    for key, numbers in record[block].items():
+                        split_rows.append({"family": family, "split": split,
+                                           "split_seed": record["seed"], "key": key, **numbers,
+                                           "floor_CovGap": record["floor"][split]["CovGap"]})
+            coverage.append(_class_coverage_frame(first["results"], family))
+            voxel_coverage.append(_class_coverage_frame([first["voxel_hcp"]], family))
+            alpha_rows.append(pd.DataFrame({"family": family, "class_id": np.arange(
+                len(CLASS_NAMES)), "class": CLASS_NAMES, "alpha_base": first["alpha"]["base"],
+                "alpha_depth_up": first["alpha"]["depth-up"]}))
+            blocks.append(self._table2_family(family, result))
+        self._csv(pd.DataFrame(cp_rows), "table2_cp.csv")
+        self._csv(pd.DataFrame(split_rows), "table2_splits.csv")
+        self._csv(concat(coverage), "table2_class_coverage.csv")
+        self._csv(concat(voxel_coverage), "table2_voxel_split_coverage.csv")
+        self._csv(concat(alpha_rows), "table2_alpha.csv")
+        self.summary["table2"] = self._family(self.first)["table2"]
+        first = conformal[self.first]["first"]
+        notes = first["notes"]
+        self.summary["scp_alpha"] = {k: float(v["scp_alpha"]) for k, v in notes.items()
+                                     if k != "depth-up*"}
+        self.summary["non_vacuous_classes"] = {k: [CLASS_NAMES[c] for c in v]
+                                               for k, v in first["non_vacuous"].items()}
+        rule = config.occupied_alpha_rule
+        rule_text = ("the **even split** 1 − α_o = sqrt(1 − α_y)" if rule == "even" else
+                     f"**α_o = {rule:g}** for each rare class (the gate keeps "
+                     f"{1 - float(rule):.0%} of each rare class's voxels)")
+        self._set("table2", template(
+            "table2", scale=config.scale, scp_alpha=f"{notes['base']['scp_alpha']:.4f}",
+            rare=_names(notes["base"]["rare_classes"]), epsilon=f"{config.epsilon:g}",
+            rule_text=rule_text, floor_draws=config.floor_draws, families="\n\n".join(blocks)))
+
+    def _table2_family(self, family: str, result: dict) -> str:
+        head, first = result["headroom"], result["first"]
+        record = self._family(family)
+        record.update(table2=result["table2"], voxel_split=result["voxel_split"],
+                      table2_floor=result["table2_floor"], headroom=head,
+                      figure4=result["figure4"])
+        self.summary.setdefault("figure4", {})[family] = result["figure4"]
+
+        def view(block: dict) -> pd.DataFrame:
+            return pd.DataFrame([{"model/method": key, "CovGap": _ms(e, "CovGap"),
+                                  "CovGap (non-vacuous)": _ms(e, "CovGap_non_vacuous"),
+                                  "AvgSize": _ms(e, "AvgSize")} for key, e in block.items()])
+
+        hcp = next(r for r in first["results"] if r.model == "base" and r.name == "HCP")
+        cccp = next(r for r in first["results"] if r.model == "base" and r.name == "CCCP")
+        same = float(np.all(hcp.sets[:, 1:] == cccp.sets[:, 1:], axis=1).mean())
+        record["hcp_equals_cccp"], record["hcp_flagged"] = same, float(hcp.occupied.mean())
+        if family == self.first:
+            self.summary.update(hcp_equals_cccp=same, hcp_flagged=record["hcp_flagged"])
+        change, std, _ = _paired_change(result["table2"], "base/HCP", "base/CCCP")
+        table2 = result["table2"]
+        auc = "; ".join(f"{c} {v['geometric']:.3f} / {v['probability']:.3f}"
+                        for c, v in head["rare_vs_empty_auc"].items())
+        text = template(
+            "table2_family", family=family, level=f"{head['occupied_alpha']:g}",
+            flagged=_percent(head["flagged_share"]), kept=_percent(head["occupied_share"]),
+            headroom_pct=_percent(head["cccp_mass_outside_gate"]),
+            headroom=head["cccp_mass_outside_gate"], auc=auc,
+            prediction=template("headroom_small" if head["cccp_mass_outside_gate"]
+                                < SMALL_HEADROOM else "headroom_large"),
+            n_splits=len(result["per_seed"]),
+            floor_scene=_ms(result["table2_floor"]["scene"], "CovGap"),
+            floor_voxel=_ms(result["table2_floor"]["voxel"], "CovGap"),
+            scene_table=markdown_table(view(table2)),
+            voxel_table=markdown_table(view(result["voxel_split"])),
+            outcome=template("outcome", hcp_size=_ms(table2["base/HCP"], "AvgSize"),
+                             cccp_size=_ms(table2["base/CCCP"], "AvgSize"),
+                             change=_signed(change, std),
+                             paper_size=_ms(table2["base/HCP paper"], "AvgSize"),
+                             flagged_test=_percent(record["hcp_flagged"]), same=_percent(same)))
+        warnings = sorted(set(first["notes"]["base"]["warnings"]))
+        if warnings:
+            text += "\n\n" + template("unattainable", items="\n".join(f"* {w}" for w in warnings))
+        return text
 
     def by_range(self, frames: dict[str, pd.DataFrame], visibility: pd.DataFrame) -> None:
         """Section 4: coverage and set size by range and by visibility."""
@@ -441,154 +413,145 @@ class ReportWriter:
         self._csv(by_range, "table3_coverage_by_range.csv")
         self._csv(visibility, "table3_coverage_by_visibility.csv")
         self.summary["coverage_by_range"] = by_range.to_dict(orient="records")
-        self._set("range", [
-            "## 4. Coverage and set size by range — and where the camera cannot see",
-            "",
-            "A planner needs the near range most. For each range r (the same VoxFormer crops as "
-            "Table 1's), over the test voxels inside it: the coverage of the occupied voxels "
-            "(share whose set holds their class), CovGap over the classes present, and AvgSize "
-            "(mean occupied-class set size over all voxels in the crop).",
-            "",
-            markdown_table(by_range, 3),
-            "",
-            "By visibility from the input camera (the occluded voxels are those the labels "
-            "come from other poses of the drive for):",
-            "",
-            markdown_table(visibility, 3),
-            "",
-        ])
+        self._set("range", template("range", family=self.first,
+                                    ranges=markdown_table(by_range, 3),
+                                    visibility=markdown_table(visibility, 3)))
 
     def tradeoff(self, alpha_sweep: pd.DataFrame, tradeoff: pd.DataFrame, no_cp: dict,
-                 base_results) -> None:
-        """Section 5: HCP's α_o trade-off and the geometric-score comparison (Figure 4)."""
+                 base_results, claims: dict) -> None:
+        """Section 5: HCP's α_o trade-off, the geometric scores (Figure 4), the paper's claim."""
         self._csv(alpha_sweep, "fig4_occupied_alpha.csv")
         self._csv(tradeoff, "fig4_tradeoff.csv")
         hcp = {r.name: r for r in base_results}
-        rare_names = [CLASS_NAMES[c] for c in RARE_CLASSES
-                      if f"recall_{CLASS_NAMES[c]}" in alpha_sweep]
-        argmax = ", ".join(f"{n} {_percent(no_cp['base'][n])}" for n in rare_names)
-        best = _argmax_points(tradeoff)
-        best_text = "; ".join(
-            f"{row.rare_class} ({row.model}): target {_percent(row.target_recall)} → IoU "
-            f"{100 * row.iou:.2f} % at recall {_percent(row.achieved_recall)}"
-            for row in best.itertuples()) if len(best) else "none"
-        self._set("tradeoff", [
-            "## 5. The α_o trade-off and Figure 4 analogue (base model)",
-            "",
-            "HCP's one free choice is the occupied-recall target 1 − α_o of the rare classes: "
-            "the gate's threshold is the conformal quantile of the rare classes' KL scores, so a "
-            "higher target flags more voxels as occupied — fewer rare voxels are lost, more "
-            "empty voxels get a set. Below, full HCP at the Table 2 targets for each target "
-            f"recall ({', '.join(_percent(t) for t in self.config.recall_targets)}), the same "
-            "for both rare classes. The argmax itself (no CP) puts "
-            f"{argmax} of the rare classes' test voxels in an occupied class; that is the point "
-            "a target must beat to add recall.",
-            "",
-            "![α_o trade-off](fig4_occupied_alpha.png)",
-            "",
-            markdown_table(alpha_sweep, 3),
-            "",
-            f"Table 2's HCP uses α_o = {self.config.occupied_alpha_rule} (AvgSize "
-            f"{hcp['HCP'].avgsize:.3f}, CovGap {hcp['HCP'].covgap:.3f}); the even split gives "
-            f"AvgSize {hcp['HCP even'].avgsize:.3f}, CovGap {hcp['HCP even'].covgap:.3f}.",
-            "",
-            "Figure 4 analogue (the paper's): for each geometric score (KL, class = `lac`, "
-            "occupied) the gate is calibrated on one rare class at each target recall (dotted "
-            "vertical lines) and scored by geometry IoU against the true occupied voxels "
-            "(`hcp.tradeoff.geometric_tradeoff`). The dashed line is the argmax's IoU "
-            f"({100 * no_cp['base']['iou']:.2f} % base, {100 * no_cp['depth-up']['iou']:.2f} % "
-            "Depth-UP); the star marks the argmax's own (recall, IoU). Each curve's best IoU "
-            f"(the ringed point): {best_text}.",
-            "",
-            "![Figure 4](fig4_tradeoff.png)",
-            "",
-            markdown_table(tradeoff.drop(columns=["threshold"]) if len(tradeoff) else tradeoff,
-                           3),
-            "",
-        ])
+        rare = [CLASS_NAMES[c] for c in RARE_CLASSES if f"recall_{CLASS_NAMES[c]}" in alpha_sweep]
+        best = _best_points(tradeoff)
+        claim_lines = [template(
+            "claim", family=f, recall_argmax=_ms(c, "person_recall_argmax", 1),
+            recall_gate=_ms(c, "person_recall_gate", 1),
+            gain=_ms(c, "person_recall_gain_pct", 1), iou_argmax=_ms(c, "iou_argmax", 1),
+            iou_gate=_ms(c, "iou_gate", 1), iou_change=_ms(c, "iou_change_pct", 1))
+            for f, c in claims.items()]
+        self.claim_lines = claim_lines
+        self._set("tradeoff", template(
+            "tradeoff", family=self.first,
+            targets=", ".join(_percent(t) for t in self.config.recall_targets),
+            argmax=", ".join(f"{n} {_percent(no_cp['base'][n])}" for n in rare),
+            sweep=markdown_table(alpha_sweep, 3), rule=self.config.occupied_alpha_rule,
+            even_size=f"{hcp['HCP even'].avgsize:.3f}",
+            even_gap=f"{hcp['HCP even'].covgap:.3f}",
+            paper_claim=PAPER_CLAIM, claims="\n".join(claim_lines),
+            iou_base=_percent(no_cp["base"]["iou"]),
+            iou_depth_up=_percent(no_cp["depth-up"]["iou"]),
+            best="; ".join(f"{r.rare_class} ({r.model}): target {_percent(r.target_recall)} → "
+                           f"IoU {100 * r.iou:.2f} % at recall {_percent(r.achieved_recall)}"
+                           for r in best.itertuples()) if len(best) else "none",
+            tradeoff=markdown_table(tradeoff.drop(columns=["threshold"]) if len(tradeoff)
+                                    else tradeoff, 3)))
 
     def sweep(self, sweep: pd.DataFrame) -> None:
         """Section 6: Figure 5."""
         self._csv(sweep, "fig5_scale_sweep.csv")
-        self._set("sweep", [
-            "## 6. Figure 5 analogue: CovGap and AvgSize against λ (base model)",
-            "",
-            "Each λ sets α_y = λ × argmax error; SCP's α follows rule (b) at each λ.",
-            "",
-            "![Figure 5](fig5_scale_sweep.png)",
-            "",
-            markdown_table(sweep, 3),
-            "",
-        ])
+        self._set("sweep", template("sweep", family=self.first, table=markdown_table(sweep, 3)))
 
     def scene(self, frame: int) -> None:
         """Section 7: the scene figure."""
-        self._set("scene", [
-            "## 7. One test scene",
-            "",
-            f"Validation scene {frame}, the test scene with the most rare-class voxels: camera "
-            "image, σ̂ of the head next to the error model's true σ, and bird's-eye views "
-            "(forward is up, the camera at the bottom centre; each column shows its highest "
-            "labelled class; grey = never observed along the drive) of the ground truth, of "
-            "which part the input camera sees, the base and Depth-UP argmax, and the columns "
-            "where HCP's set (base model) holds person or bicyclist. The class legend is beside "
-            "the views.",
-            "",
-            "![scene](fig_scene.png)",
-            "",
-        ])
+        self._set("scene", template("scene", frame=frame, family=self.first))
 
-    def finish(self, stages, seeds, occluded_fraction: float, sigma: dict) -> dict:
-        """Training curves and run details; returns the summary dict."""
-        meta = self.shipped.meta
+    def section(self, key: str, text: str, summary: dict | None = None) -> None:
+        """Another stage's section (``risk``, ``tree``) and its summary entry."""
+        if summary is not None:
+            self.summary[key] = summary
+        self._set(key, text)
+
+    def finish(self, stages, occluded_fraction: float, cached: int) -> dict:
+        """Training curves, run details and the summary section; returns the summary dict."""
+        meta = self.weights[self.first].meta
         wall = stages.total()
-        self.sections["training"] = [
-            "## Training curves",
-            "",
-            "Loss of every training step of the shipped networks (`losses.json` beside the "
-            f"weights), a running mean over {max(1, self.train.steps // 20)} steps: the σ̂ "
-            "head's KL loss and the occupancy networks' class-weighted cross-entropy, one line "
-            "per seed. Reproduce the weights with `" + meta.get("command", "hcp demo train")
-            + f"` ({meta.get('train_time_s', float('nan')):.0f} s with {meta.get('jobs', '?')} "
-            "processes when the shipped ones were made).",
-            "",
-            "![training](fig_training.png)",
-            "",
-        ]
-        config_table = pd.DataFrame({"setting": [f"demo.{k}" for k in self.config.as_dict()]
-                                     + [f"train.{k}" for k in self.train.as_dict()],
-                                     "value": [str(v) for v in self.config.as_dict().values()]
-                                     + [str(v) for v in self.train.as_dict().values()]})
+        cpu = round(sum(stages.cpu.values()), 2)
+        self.sections["training"] = template(
+            "training", family=self.first, command=meta.get("command", "hcp demo train"),
+            train_time=f"{meta.get('train_time_s', float('nan')):.0f}",
+            jobs=meta.get("jobs", "?"))
+        settings = pd.DataFrame(
+            [{"setting": f"demo.{k}", "value": str(v)} for k, v in self.config.as_dict().items()]
+            + [{"setting": f"train[{f}].{k}", "value": str(v)} for f, w in self.weights.items()
+               for k, v in w.config.as_dict().items()])
         stage_table = pd.DataFrame({"stage": list(stages.stages),
-                                    "seconds": list(stages.stages.values())})
-        self.sections["run"] = [
-            "## Run",
-            "",
-            f"* preset {'quick' if self.config.quick else 'default'}, training seeds evaluated "
-            f"{seeds}, torch threads {self.config.threads} (CPU), torch {torch.__version__}, "
-            f"Python {platform.python_version()}",
-            f"* wall time **{wall:.1f} s**",
-            "* files: " + ", ".join(f"`{f}`" for f in dict.fromkeys(self.files)) + ", "
-            "`summary.json`",
-            "",
-            markdown_table(stage_table),
-            "",
-            "<details><summary>every setting</summary>",
-            "",
-            markdown_table(config_table),
-            "",
-            "</details>",
-            "",
-        ]
-        self._write()
+                                    "wall (s)": list(stages.stages.values()),
+                                    "CPU (s)": [stages.cpu[k] for k in stages.stages]})
+        self.sections["run"] = template(
+            "run", preset="quick" if self.config.quick else "default",
+            families=", ".join(self.weights), seeds=self.summary["seeds"],
+            threads=self.config.threads, torch=torch.__version__,
+            python=platform.python_version(), wall=f"{wall:.1f}", cpu=f"{cpu:.1f}",
+            cached=cached, n_val=self.config.n_val,
+            files=", ".join(f"`{f}`" for f in dict.fromkeys(self.files)) + ", `summary.json`",
+            stages=markdown_table(stage_table), settings=markdown_table(settings))
         self.summary.update(
             config=self.config.as_dict(),
-            weights={"folder": self._weights_label(), "commit": meta.get("commit"),
-                     "dirty": meta.get("dirty"), "command": meta.get("command"),
-                     "train": self.train.as_dict()},
-            timings=dict(stages.stages), wall_time_s=wall, out_dir=str(self.out))
+            weights={f: {"folder": self._label(w), "commit": w.meta.get("commit"),
+                         "dirty": w.meta.get("dirty"), "command": w.meta.get("command"),
+                         "train": w.config.as_dict()} for f, w in self.weights.items()},
+            timings=dict(stages.stages), cpu_timings=dict(stages.cpu), wall_time_s=wall,
+            cpu_time_s=cpu, scenes_cached=cached, out_dir=str(self.out))
         self.summary = _json_ready(self.summary)
+        self.sections["summary"] = self._summary_section()
+        self._write()
         return self.summary
+
+    def _summary_section(self) -> str:
+        families, conclusions = [], []
+        for family, record in self.summary["families"].items():
+            t1, t2, voxel = record["table1"]["base"], record["table2"], record["voxel_split"]
+            floor = record["table2_floor"]
+            cell = {k.split("/")[1].replace(" ", "_"):
+                    f"{_ms(t2[k], 'CovGap')} / {_ms(t2[k], 'AvgSize')}"
+                    for k in ("base/SCP", "base/CCCP", "base/HCP", "base/HCP paper")}
+            families.append(template(
+                "summary_family", family=family, iou=_ms(t1, "IoU", 1), miou=_ms(t1, "mIoU", 1),
+                precision=_ms(t1, "Precision", 1), recall=_ms(t1, "Recall", 1),
+                headroom=record["headroom"]["cccp_mass_outside_gate"], **cell,
+                floor_scene=_ms(floor["scene"], "CovGap"),
+                floor_voxel=_ms(floor["voxel"], "CovGap"),
+                **{f"voxel_{m}": _ms(voxel[f"base/{m}"], "CovGap") for m in ("SCP", "CCCP",
+                                                                             "HCP")}))
+            conclusions.append(self._conclusion(family, record))
+        return template(
+            "summary", n_val=self.config.n_val, n_splits=len(self.config.split_seeds),
+            n_cal=self.n_cal, n_test=self.n_test, scale=self.config.scale,
+            n_table1=self.config.n_table1, family_lines="\n".join(families),
+            conclusion_lines="\n".join(conclusions),
+            risk_pointer=("section \"Per-scan guarantees\"" if "risk" in self.sections else
+                          "`hcp.risk`; this run has no per-scan section"),
+            paper_claim=PAPER_CLAIM,
+            claim_lines="; ".join(line.lstrip("* ").rstrip(".")
+                                  for line in getattr(self, "claim_lines", [])) or "–")
+
+    def _conclusion(self, family: str, record: dict) -> str:
+        t2, head = record["table2"], record["headroom"]["cccp_mass_outside_gate"]
+        change, std, n = _paired_change(t2, "base/HCP", "base/CCCP")
+        paper, paper_std, _ = _paired_change(t2, "base/HCP paper", "base/CCCP")
+        name = ("conclusion_equal" if not _beyond_noise(change, std, n, least=1.0) else
+                "conclusion_smaller" if change < 0 else "conclusion_larger")
+        text = template(name, family=family, change=_signed(abs(change) if name !=
+                                                             "conclusion_equal" else change, std),
+                        headroom=head, headroom_pct=100 * head,
+                        hcp_gap=_ms(t2["base/HCP"], "CovGap"),
+                        cccp_gap=_ms(t2["base/CCCP"], "CovGap"),
+                        paper_change=_signed(paper, paper_std),
+                        paper_gap=_ms(t2["base/HCP paper"], "CovGap"))
+        scp = np.asarray(t2["base/SCP"]["per_seed"]["CovGap"], dtype=np.float64)
+        cccp = np.asarray(t2["base/CCCP"]["per_seed"]["CovGap"], dtype=np.float64)
+        difference = scp - cccp
+        spread = float(difference.std(ddof=1)) if difference.size > 1 else math.nan
+        verdict = (("SCP's is larger beyond the split spread" if difference.mean() > 0 else
+                    "SCP's is smaller beyond the split spread")
+                   if _beyond_noise(float(difference.mean()), spread, difference.size)
+                   else "the two do not differ beyond the split spread")
+        return text + "\n" + template("conclusion_scp", family=family,
+                                      scp_gap=_ms(t2["base/SCP"], "CovGap"),
+                                      cccp_gap=_ms(t2["base/CCCP"], "CovGap"),
+                                      scp_verdict=verdict)
 
 
 def _json_ready(value):
@@ -604,7 +567,7 @@ def _json_ready(value):
     return value
 
 
-def _argmax_points(tradeoff: pd.DataFrame) -> pd.DataFrame:
+def _best_points(tradeoff: pd.DataFrame) -> pd.DataFrame:
     """Per (model, rare class), the KL curve's point of highest IoU."""
     if not len(tradeoff):
         return tradeoff
@@ -613,52 +576,28 @@ def _argmax_points(tradeoff: pd.DataFrame) -> pd.DataFrame:
     return kl.loc[index.to_numpy()]
 
 
-def _hcp_vs_cccp_text(same: float, gate_empty: float, plug_in: float) -> str:
-    if same > 0.99:
-        return ("So here HCP ≈ CCCP: to keep 1 − α_o of the rare classes' voxels the gate must "
-                "flag almost every voxel whose sets CCCP fills, and every other class then "
-                "passes the gate almost entirely (plug-in α_o ≈ 0, so α_s ≈ α_y and the "
-                "semantic thresholds equal CCCP's). HCP can only differ from CCCP where its gate "
-                "says \"empty\"; it helps when the rare classes look more occupied to the "
-                "network than the empty voxels CCCP fills, and not when they do not.")
-    return (f"HCP differs from CCCP on {_percent(1 - same)} of the test voxels, "
-            f"{_percent(gate_empty)} of them voxels its gate calls empty, where HCP's set is "
-            "{empty} and CCCP may add occupied classes (the source of HCP's smaller AvgSize); "
-            "on flagged voxels the two differ only through α_s = 1 − (1 − α_y)/(1 − α_o) < α_y "
-            f"(median plug-in α_o {plug_in:.3f}), which makes HCP's sets there a little larger.")
-
-
-def _class_coverage_frame(results) -> pd.DataFrame:
+def _class_coverage_frame(results, family: str) -> pd.DataFrame:
     parts = []
     for result in results:
         table = result.table.copy()
         table.insert(0, "class_id", np.arange(len(table)))
         table.insert(0, "method", result.name)
         table.insert(0, "model", result.model)
+        table.insert(0, "family", family)
         parts.append(table)
     return pd.concat(parts, ignore_index=True)
 
 
-def _coverage_view(coverage: pd.DataFrame, model: str, method: str) -> pd.DataFrame:
-    part = coverage[(coverage["model"] == model) & (coverage["method"] == method)]
-    part = part[(part["class_id"] > 0) & (part["support"] > 0)]
-    columns = ["class", "calibration_support", "support", "target_coverage", "coverage",
-               "mean_set_size"]
-    if "semantic_alpha" in part:
-        columns += ["occupied_recall", "occupied_alpha", "semantic_alpha"]
-    return part[columns]
-
-
 def summary_text(summary: dict) -> str:
     """A few lines for the terminal."""
-    lines = [f"α-OCC demo finished in {summary['wall_time_s']:.1f} s → {summary['out_dir']}"
-             "/report.md",
-             f"  occluded_fraction {summary['occluded_fraction']:.3f}, seeds {summary['seeds']}"]
-    for model, row in summary["table1"].items():
-        spread = "" if row["IoU_std"] is None else f" ± {row['IoU_std']:.2f}"
-        spread_m = "" if row["mIoU_std"] is None else f" ± {row['mIoU_std']:.2f}"
-        lines.append(f"  {model:9s} IoU {row['IoU']:6.2f}{spread:8s} mIoU {row['mIoU']:6.2f}"
-                     f"{spread_m}")
-    for key, row in summary["table2"].items():
-        lines.append(f"  {key:18s} CovGap {row['CovGap']:.3f}  AvgSize {row['AvgSize']:.3f}")
+    lines = [f"α-OCC demo finished in {summary['wall_time_s']:.1f} s (CPU "
+             f"{summary['cpu_time_s']:.1f} s) → {summary['out_dir']}/report.md"]
+    for family, record in summary["families"].items():
+        row = record["table1"]["base"]
+        lines.append(f"  {family}: base IoU {row['IoU']:.2f}, mIoU {row['mIoU']:.2f}; headroom "
+                     f"{record['headroom']['cccp_mass_outside_gate']:.4f}")
+        for key in ("base/SCP", "base/CCCP", "base/HCP", "base/HCP paper"):
+            entry = record["table2"][key]
+            lines.append(f"    {key:15s} CovGap {_ms(entry, 'CovGap')}  AvgSize "
+                         f"{_ms(entry, 'AvgSize')}")
     return "\n".join(lines)
