@@ -19,8 +19,10 @@ __all__ = ["add_parser", "run", "run_train"]
 EXAMPLES = """\
 examples:
   hcp demo --out demo_out                      # the full demo from the shipped weights
-  hcp demo --out demo_out --quick              # fewer scenes, the first seed only
+  hcp demo --out demo_out --quick              # 40 scenes, 2 split seeds, the first seed only
   hcp demo --out demo_out --threads 1          # one torch thread, one scene process
+  hcp demo --out demo_out --no-cache           # render every scene again, leave the cache
+  hcp demo --out demo_out --families default --n-val 100 --split-seeds 0 1 2
   hcp demo train --out my_weights --jobs 2     # retrain every network (background-friendly)
   hcp demo --out demo_mine --weights my_weights
 """
@@ -43,6 +45,24 @@ def _threads(text: str) -> int:
     return value
 
 
+def _at_least(least: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected an integer >= {least}, got {text!r}") from None
+        if value < least:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {least}, got {value}")
+        return value
+
+    return parse
+
+
+def _seed(text: str) -> int:
+    return _at_least(0)(text)
+
+
 def _occupied_alpha(text: str) -> float | str:
     if text == "even":
         return text
@@ -62,7 +82,10 @@ def add_parser(commands: Any, common: argparse.ArgumentParser) -> None:
         "demo", parents=[common], formatter_class=raw, epilog=EXAMPLES,
         help="run the end-to-end synthetic demo (or `hcp demo train` its networks)",
         usage="hcp demo --out DIR [--quick] [--weights DIR] [--threads N] "
-              "[--occupied-alpha A] [--quiet] [--verbose]\n"
+              "[--occupied-alpha A]\n"
+              "                [--families NAME ...] [--n-val N] [--n-table1 N] "
+              "[--split-seeds S ...] [--no-cache]\n"
+              "                [--quiet] [--verbose]\n"
               "       hcp demo train --out DIR [options]",
         description="Evaluate the shipped Depth-UP / occupancy networks on a synthetic "
                     "driving world, run SCP / CCCP / HCP on them and write a report.",
@@ -72,7 +95,8 @@ def add_parser(commands: Any, common: argparse.ArgumentParser) -> None:
     demo.add_argument("--out", metavar="DIR",
                       help="output folder for the report (needed to run the demo)")
     demo.add_argument("--quick", action="store_true",
-                      help="12 validation scenes, the first training seed, short sweeps")
+                      help="40 validation scenes (Table 1 on 12), 2 split seeds, the first "
+                           "training seed, short sweeps")
     demo.add_argument("--weights", metavar="DIR", default=None,
                       help="weights written by `hcp demo train` (default: the shipped ones)")
     demo.add_argument("--threads", type=_threads, default=None, metavar="N",
@@ -80,6 +104,19 @@ def add_parser(commands: Any, common: argparse.ArgumentParser) -> None:
     demo.add_argument("--occupied-alpha", type=_occupied_alpha, default=None, metavar="A",
                       help="HCP's rare-class occupied α: a number in (0, 1) or 'even' "
                            "(default 0.1, the estimator's)")
+    demo.add_argument("--families", nargs="+", default=None, metavar="NAME",
+                      help="network families to evaluate (default: default voxformer-like; "
+                           "the first one's numbers are also the summary's top-level tables)")
+    demo.add_argument("--n-val", type=_at_least(2), default=None, metavar="N",
+                      help="validation scenes of the conformal tables (default 200, quick 40)")
+    demo.add_argument("--n-table1", type=_threads, default=None, metavar="N",
+                      help="the first N validation scenes score Table 1 (default 48, quick 12)")
+    demo.add_argument("--split-seeds", type=_seed, nargs="+", default=None, metavar="S",
+                      help="seeds of the random calibration / test splits (default 0 1 2 3 4, "
+                           "quick 0 1)")
+    demo.add_argument("--no-cache", action="store_true",
+                      help="render every validation scene instead of reading the scene cache "
+                           "($HCP_CACHE/demo or ~/.cache/hcp/demo), and write nothing there")
     demo.set_defaults(run=run, demo_parser=demo)
     sub = demo.add_subparsers(dest="demo_command", metavar="{train}")
     train = sub.add_parser(
@@ -113,6 +150,7 @@ def _import_demo():
 
     try:
         demo = importlib.import_module("hcp.demo")
+        importlib.import_module("hcp.demo.pipeline")  # torch and matplotlib, or ImportError
     except ImportError as error:
         raise CommandError(
             f"the demo is not available in this installation (importing hcp.demo failed: "
@@ -129,8 +167,29 @@ def run(args: argparse.Namespace) -> int:
     config = demo.quick_config() if args.quick else demo.default_config()
     if args.threads is not None:
         config = config.replace(threads=args.threads)
+    changes: dict[str, Any] = {}
     if args.occupied_alpha is not None:
-        config = config.replace(occupied_alpha_rule=args.occupied_alpha)
+        changes["occupied_alpha_rule"] = args.occupied_alpha
+    if args.families is not None:
+        changes["families"] = tuple(args.families)
+    if args.n_val is not None:
+        changes["n_val"] = args.n_val
+        if args.n_table1 is None:  # Table 1 keeps its count unless that exceeds the scenes
+            changes["n_table1"] = min(config.n_table1, args.n_val)
+    if args.n_table1 is not None:
+        changes["n_table1"] = args.n_table1
+    if args.split_seeds is not None:
+        changes["split_seeds"] = tuple(args.split_seeds)
+    if args.no_cache:
+        changes["cache"] = False
+    try:
+        config = config.replace(**changes)
+    except ValueError as error:
+        option = {"families": "--families", "n_val": "--n-val", "n_table1": "--n-table1",
+                  "split_seeds": "--split-seeds", "calibration_fraction": "--n-val"}
+        name = str(error).split(":", 1)[0]
+        raise CommandError(f"{option.get(name, name)}: {str(error).split(':', 1)[-1].strip()}"
+                           ) from None
     try:
         demo.run_demo(args.out, config=config, weights=args.weights, progress=not args.quiet)
     except (FileNotFoundError, ValueError) as error:

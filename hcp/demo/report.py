@@ -487,11 +487,12 @@ class ReportWriter:
             cached=cached, n_val=self.config.n_val,
             files=", ".join(f"`{f}`" for f in dict.fromkeys(self.files)) + ", `summary.json`",
             stages=markdown_table(stage_table), settings=markdown_table(settings))
+        records = {f: {"folder": self._label(w), "commit": w.meta.get("commit"),
+                       "dirty": w.meta.get("dirty"), "command": w.meta.get("command"),
+                       "train": w.config.as_dict()} for f, w in self.weights.items()}
         self.summary.update(
             config=self.config.as_dict(),
-            weights={f: {"folder": self._label(w), "commit": w.meta.get("commit"),
-                         "dirty": w.meta.get("dirty"), "command": w.meta.get("command"),
-                         "train": w.config.as_dict()} for f, w in self.weights.items()},
+            weights={**records[self.first], "families": records},
             timings=dict(stages.stages), cpu_timings=dict(stages.cpu), wall_time_s=wall,
             cpu_time_s=cpu, scenes_cached=cached, out_dir=str(self.out))
         self.summary = _json_ready(self.summary)

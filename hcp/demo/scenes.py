@@ -100,7 +100,9 @@ def _render(task: tuple[int, float, float]) -> dict:
     seed, voxel_size, downscale = task
     # error_model only decides d̂, which family_frames redraws per family
     frame = make_frame(int(seed), voxel_size=voxel_size, downscale=downscale)
-    return {"image": np.asarray(frame.image, dtype=np.float32),
+    # C order: the renderer's image is a transposed view, and torch's convolutions may pick
+    # another kernel (other rounding) for another memory layout than the cached copy's
+    return {"image": np.ascontiguousarray(frame.image, dtype=np.float32),
             "depth": np.asarray(frame.depth, dtype=np.float64),
             "semantic": np.asarray(frame.semantic, dtype=np.uint8),
             "labels": np.asarray(frame.labels_eval, dtype=np.uint8),
@@ -198,7 +200,7 @@ def load_scenes(seeds, voxel_size: float, downscale: float, *, workers: int = 1,
         found[seed] = arrays
         if cache:
             _write(folder / f"{seed}.npz", key, seed, arrays)
-    ordered = [found[s] for s in seeds.tolist()]
+    ordered = [found[s] for s in seeds.tolist()]  # np.stack below: C-ordered arrays
     return SceneSet(seeds=seeds, cached=len(seeds) - len(missing),
                     **{f"{n}s" if n == "image" else n: np.stack([a[n] for a in ordered])
                        for n in _ARRAYS})

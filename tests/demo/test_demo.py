@@ -27,7 +27,8 @@ from hcp.demo.training import default_weights_dir, network_file, total_size_mib,
 from hcp.occ.synthetic import CLASS_COLORS
 
 TABLES = ["table1_ssc.csv", "table1_ssc_per_seed.csv", "table1_by_range.csv", "table2_cp.csv",
-          "table2_class_coverage.csv", "table2_alpha.csv", "table2_voxel_split_coverage.csv",
+          "table2_splits.csv", "table2_class_coverage.csv", "table2_alpha.csv",
+          "table2_voxel_split_coverage.csv",
           "table3_coverage_by_range.csv", "table3_coverage_by_visibility.csv",
           "fig4_tradeoff.csv", "fig4_occupied_alpha.csv", "fig5_scale_sweep.csv",
           "sigma_head.csv"]
@@ -35,11 +36,25 @@ FIGURES = ["fig4_tradeoff.png", "fig4_occupied_alpha.png", "fig5_scale_sweep.png
            "fig_scene.png", "fig_training.png"]
 
 
+# The quick preset made smaller still for the tests: 24 scenes, Table 1 on 6.
+SMALL = ["--quick", "--n-val", "24", "--n-table1", "6"]
+
+
 @pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
-    """The --quick demo from the shipped weights through the command line (one thread)."""
+def scene_cache(tmp_path_factory):
+    """A scene cache of this module's own (the user's cache is never touched)."""
+    folder = tmp_path_factory.mktemp("scene_cache")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("HCP_CACHE", str(folder))
+        yield folder
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory, scene_cache):
+    """The small --quick demo from the shipped weights through the command line (one thread,
+    every scene rendered: the cache starts empty)."""
     out = tmp_path_factory.mktemp("demo_quick")
-    assert main(["demo", "--out", str(out), "--quick", "--threads", "1", "--quiet"]) == 0
+    assert main(["demo", "--out", str(out), *SMALL, "--threads", "1", "--quiet"]) == 0
     return out
 
 
@@ -54,6 +69,10 @@ def test_quick_run_writes_every_table_and_figure(quick_run):
         table = pd.read_csv(quick_run / name)
         assert len(table) > 0, name
         assert name in report, name
+    assert report.startswith("# α-OCC end-to-end demo")
+    assert report.split("\n## ")[1].startswith("Summary")
+    summary_lines = report.split("\n## Summary\n", 1)[1].split("\n## ", 1)[0].strip()
+    assert len(summary_lines.splitlines()) <= 18  # + heading and blank line: at most 20
     for heading in ["The world and the protocol", "Table 1 analogue", "Table 2 analogue",
                     "Coverage and set size by range", "α_o trade-off", "Figure 4 analogue",
                     "Figure 5 analogue", "One test scene", "Training curves"]:
@@ -68,14 +87,19 @@ def test_quick_run_writes_every_table_and_figure(quick_run):
 
 def test_quick_run_tables_hold_all_models_and_methods(quick_run):
     ssc = pd.read_csv(quick_run / "table1_ssc_per_seed.csv")
-    assert ssc["model"].tolist() == ["base", "pgc", "pss", "depth-up"]
+    assert ssc[ssc["family"] == "default"]["model"].tolist() == ["base", "pgc", "pss",
+                                                                 "depth-up"]
+    assert ssc[ssc["family"] == "voxformer-like"]["model"].tolist() == ["base", "depth-up"]
     values = ssc[["IoU", "Precision", "Recall", "mIoU"]]
     assert ((values >= 0) & (values <= 100)).all().all()
     cp = pd.read_csv(quick_run / "table2_cp.csv")
-    assert list(zip(cp["model"], cp["method"], strict=True)) == [
-        ("base", "SCP"), ("base", "CCCP"), ("base", "HCP"), ("base", "HCP even"),
-        ("depth-up", "HCP*"), ("depth-up", "SCP"), ("depth-up", "CCCP"), ("depth-up", "HCP"),
-        ("depth-up", "HCP even")]
+    for family in ("default", "voxformer-like"):
+        part = cp[cp["family"] == family]
+        assert list(zip(part["model"], part["method"], strict=True)) == [
+            ("base", "SCP"), ("base", "CCCP"), ("base", "HCP"), ("base", "HCP paper"),
+            ("base", "HCP even"), ("depth-up", "HCP*"), ("depth-up", "SCP"),
+            ("depth-up", "CCCP"), ("depth-up", "HCP"), ("depth-up", "HCP paper"),
+            ("depth-up", "HCP even")]
     by_range = pd.read_csv(quick_run / "table3_coverage_by_range.csv")
     assert sorted(set(by_range["range_m"])) == [12.8, 25.6, 51.2]
     near = by_range[by_range["range_m"] == 12.8]["voxels"].to_numpy()
@@ -89,35 +113,43 @@ def test_quick_run_tables_hold_all_models_and_methods(quick_run):
 
 def test_quick_run_hcp_meets_class_targets(quick_run):
     """On exchangeable (voxel-split) calibration and test rows, HCP's coverage of every class
-    with enough voxels and an attainable target is at least its target minus three standard
-    errors (binomial on the test voxels plus the spread of the calibration quantile).
+    with enough voxels and an attainable target is at least its target minus four standard
+    errors (binomial on the test voxels plus the spread of the calibration quantile), and the
+    mean shortfall over those classes is within three standard errors of that mean.
 
-    The report's scene split is not checked this way: voxels of one scene are correlated, and
-    with a handful of scenes its coverage legitimately scatters beyond a binomial tolerance.
+    Four, not three: the voxels of one object are near duplicates, so even a voxel split's
+    coverage scatters more than independent voxels would (one car is many voxels); a method
+    calibrated at the wrong level misses by far more on these counts. The scene split is not
+    checked this way: whole scenes move between calibration and test.
     """
     coverage = pd.read_csv(quick_run / "table2_voxel_split_coverage.csv")
     hcp = coverage[(coverage["method"] == "HCP") & (coverage["class_id"] > 0)]
     checked = hcp[(hcp["support"] >= 30) & (hcp["calibration_support"] >= 30)
                   & (hcp["semantic_alpha"] > 0)]
-    assert len(checked) >= 5
+    assert len(checked) >= 10
     target = checked["target_coverage"].to_numpy()
     n_test = checked["support"].to_numpy()
     n_cal = checked["calibration_support"].to_numpy()
-    tolerance = 3 * np.sqrt(target * (1 - target) * (1 / n_test + 1 / n_cal))
-    short = checked[checked["coverage"].to_numpy() < target - tolerance - 1e-12]
-    assert short.empty, short[["model", "method", "class", "support", "target_coverage",
+    error = np.sqrt(target * (1 - target) * (1 / n_test + 1 / n_cal))
+    short = checked[checked["coverage"].to_numpy() < target - 4 * error - 1e-12]
+    assert short.empty, short[["family", "method", "class", "support", "target_coverage",
                                "coverage"]].to_string()
+    mean_gap = float(np.mean(checked["coverage"].to_numpy() - target))
+    assert mean_gap >= -3 * float(np.sqrt(np.sum(error ** 2))) / len(checked)
 
 
 def test_quick_run_summary_matches_tables(quick_run):
     summary = json.loads((quick_run / "summary.json").read_text())
-    ssc = pd.read_csv(quick_run / "table1_ssc_per_seed.csv").set_index("model")
+    ssc = pd.read_csv(quick_run / "table1_ssc_per_seed.csv")
+    ssc = ssc[ssc["family"] == "default"].set_index("model")
     for model, row in summary["table1"].items():
         assert math.isclose(row["mIoU"], ssc.loc[model, "mIoU"], rel_tol=1e-9)
     cp = pd.read_csv(quick_run / "table2_cp.csv")
     for record in cp.itertuples():
-        assert math.isclose(summary["table2"][f"{record.model}/{record.method}"]["AvgSize"],
-                            record.AvgSize, rel_tol=1e-9)
+        entry = summary["families"][record.family]["table2"][f"{record.model}/{record.method}"]
+        assert math.isclose(entry["AvgSize"], record.AvgSize, rel_tol=1e-9)
+        if record.family == "default":
+            assert summary["table2"][f"{record.model}/{record.method}"] == entry
     assert summary["config"]["quick"] is True
     assert summary["seeds"] == [load_weights().config.seeds[0]]
     assert 0 < summary["occluded_fraction"] < 1
@@ -125,17 +157,69 @@ def test_quick_run_summary_matches_tables(quick_run):
 
 
 def test_same_weights_and_settings_give_identical_numbers(tmp_path, quick_run):
-    """The quick run again (in Python, other folder): the same numbers and tables; torch's
-    thread count and determinism flag are restored afterwards."""
+    """The quick run again (in Python, other folder, every scene now read from the cache):
+    the same numbers and tables; torch's thread count and determinism flag are restored."""
     before = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled())
-    summary = run_demo(tmp_path, config=quick_config().replace(threads=1), progress=False)
+    config = quick_config().replace(threads=1, n_val=24, n_table1=6)
+    summary = run_demo(tmp_path, config=config, progress=False)
     first = json.loads((quick_run / "summary.json").read_text())
-    drop = ("timings", "wall_time_s", "out_dir")
+    assert (first["scenes_cached"], summary["scenes_cached"]) == (0, 24)
+    drop = ("timings", "cpu_timings", "wall_time_s", "cpu_time_s", "out_dir", "scenes_cached")
     assert {k: v for k, v in summary.items() if k not in drop} == \
         {k: v for k, v in first.items() if k not in drop}
     for name in ["table1_ssc_per_seed.csv", "table2_cp.csv", "table2_class_coverage.csv"]:
         assert (tmp_path / name).read_bytes() == (quick_run / name).read_bytes()
     assert (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()) == before
+
+
+# -- the summary's schema ---------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def small_summary(quick_run):
+    return json.loads((quick_run / "summary.json").read_text()), quick_run
+
+
+def _finite(value) -> bool:
+    return isinstance(value, int | float) and math.isfinite(value)
+
+
+def test_summary_schema_has_both_families_with_their_tables(small_summary):
+    summary, _ = small_summary
+    assert summary["config"]["n_val"] == 24 and summary["n_table1"] == 6
+    assert summary["split_seeds"] == [0, 1] and len(summary["split_seeds"]) >= 2
+    assert list(summary["families"]) == ["default", "voxformer-like"]
+    for family, record in summary["families"].items():
+        assert set(record["table1"]) == ({"base", "pgc", "pss", "depth-up"}
+                                         if family == "default" else {"base", "depth-up"})
+        for metric in ("IoU", "mIoU", "Precision", "Recall"):
+            assert _finite(record["table1"]["base"][metric])
+        for key in ("base/SCP", "base/CCCP", "base/HCP", "base/HCP paper", "depth-up/HCP",
+                    "depth-up/HCP*"):
+            for field in ("CovGap", "CovGap_std", "AvgSize", "AvgSize_std"):
+                assert _finite(record["table2"][key][field]), (family, key, field)
+        for key in ("base/SCP", "base/CCCP", "base/HCP", "base/HCP paper"):
+            for field in ("CovGap", "CovGap_std", "AvgSize", "AvgSize_std"):
+                assert _finite(record["voxel_split"][key][field]), (family, key, field)
+        for split in ("scene", "voxel"):
+            assert 0 < record["table2_floor"][split]["CovGap"] < 1
+        assert 0 <= record["headroom"]["cccp_mass_outside_gate"] <= 1
+        claim = summary["figure4"][family]
+        assert claim == record["figure4"]
+        for field in ("person_recall_gain_pct", "iou_change_pct", "iou_argmax", "iou_gate"):
+            assert _finite(claim[field]), field
+    assert summary["table2"] == summary["families"]["default"]["table2"]
+    assert summary["table1"] == summary["families"]["default"]["table1"]
+
+
+def test_summary_section_states_the_numbers_of_the_tables(small_summary):
+    summary, out = small_summary
+    report = (out / "report.md").read_text()
+    head = report.split("\n## Summary\n", 1)[1].split("\n## ", 1)[0]
+    for family, record in summary["families"].items():
+        cccp = record["table2"]["base/CCCP"]
+        assert f"{cccp['CovGap']:.3f} ± {cccp['CovGap_std']:.3f}" in head
+        assert f"headroom {record['headroom']['cccp_mass_outside_gate']:.3f}" in head
+        assert f"**{family}" in head
+    assert "+45 % person occupied recall" in head
 
 
 # -- the shipped weights ----------------------------------------------------------------------
@@ -215,6 +299,10 @@ def test_training_writes_loadable_weights_independent_of_jobs(tmp_path, monkeypa
     ({"threads": 0}, "threads"), ({"scale": 1.2}, "scale"),
     ({"recall_targets": (0.0, 0.5)}, "recall_targets"), ({"ranges": (-1.0,)}, "ranges"),
     ({"occupied_alpha_rule": "half"}, "occupied_alpha_rule"),
+    ({"n_table1": 30, "n_val": 20}, "n_table1"), ({"split_seeds": ()}, "split_seeds"),
+    ({"split_seeds": (0, 0)}, "split_seeds"), ({"split_seeds": (-1,)}, "split_seeds"),
+    ({"families": ("default", "other")}, "families"), ({"families": ()}, "families"),
+    ({"floor_draws": 0}, "floor_draws"),
 ])
 def test_demo_config_rejects_bad_settings(change, message):
     with pytest.raises(ValueError, match=message):
@@ -376,6 +464,26 @@ def _status(argv: list[str]) -> int:
 def test_cli_rejects_zero_threads(tmp_path, capsys):
     assert _status(["demo", "--out", str(tmp_path), "--threads", "0"]) == 2
     assert "--threads" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--n-val", "1"], "--n-val"), (["--split-seeds", "2", "2"], "--split-seeds"),
+    (["--families", "nope"], "--families"), (["--n-val", "10", "--n-table1", "11"],
+                                             "--n-table1"),
+    (["--split-seeds", "x"], "--split-seeds"),
+])
+def test_cli_rejects_bad_demo_settings(tmp_path, capsys, argv, message):
+    assert _status(["demo", "--out", str(tmp_path), *argv]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "report.md").exists()
+
+
+def test_cli_help_lists_the_new_options(capsys):
+    assert _status(["demo", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("usage: hcp demo --out DIR [--quick]")
+    for option in ("--no-cache", "--families", "--n-val", "--n-table1", "--split-seeds"):
+        assert option in text, option
 
 
 def test_cli_requires_out(capsys):
