@@ -19,7 +19,7 @@ __all__ = ["add_parser", "run", "run_train"]
 EXAMPLES = """\
 examples:
   hcp demo --out demo_out                      # the full demo from the shipped weights
-  hcp demo --out demo_out --quick              # 40 scenes, 2 split seeds, the first seed only
+  hcp demo --out demo_out --quick              # 32 scenes, 2 split seeds, the first seed only
   hcp demo --out demo_out --threads 1          # one torch thread, one scene process
   hcp demo --out demo_out --no-cache           # render every scene again, leave the cache
   hcp demo --out demo_out --families default --n-val 100 --split-seeds 0 1 2
@@ -95,7 +95,7 @@ def add_parser(commands: Any, common: argparse.ArgumentParser) -> None:
     demo.add_argument("--out", metavar="DIR",
                       help="output folder for the report (needed to run the demo)")
     demo.add_argument("--quick", action="store_true",
-                      help="40 validation scenes (Table 1 on 12), 2 split seeds, the first "
+                      help="32 validation scenes (Table 1 on 8), 2 split seeds, the first "
                            "training seed, short sweeps")
     demo.add_argument("--weights", metavar="DIR", default=None,
                       help="weights written by `hcp demo train` (default: the shipped ones)")
@@ -108,9 +108,9 @@ def add_parser(commands: Any, common: argparse.ArgumentParser) -> None:
                       help="network families to evaluate (default: default voxformer-like; "
                            "the first one's numbers are also the summary's top-level tables)")
     demo.add_argument("--n-val", type=_at_least(2), default=None, metavar="N",
-                      help="validation scenes of the conformal tables (default 200, quick 40)")
+                      help="validation scenes of the conformal tables (default 200, quick 32)")
     demo.add_argument("--n-table1", type=_threads, default=None, metavar="N",
-                      help="the first N validation scenes score Table 1 (default 48, quick 12)")
+                      help="the first N validation scenes score Table 1 (default 48, quick 8)")
     demo.add_argument("--split-seeds", type=_seed, nargs="+", default=None, metavar="S",
                       help="seeds of the random calibration / test splits (default 0 1 2 3 4, "
                            "quick 0 1)")

@@ -268,7 +268,7 @@ class DemoConfig:
     Examples
     --------
     >>> quick_config().n_val, default_config().n_val
-    (40, 200)
+    (32, 200)
     """
 
     n_val: int = 200
@@ -347,7 +347,7 @@ def default_config() -> DemoConfig:
 
 
 def quick_config() -> DemoConfig:
-    """The ``--quick`` demo: 40 validation scenes (Table 1 on the first 12), two split seeds,
+    """The ``--quick`` demo: 32 validation scenes (Table 1 on the first 8), two split seeds,
     the first training seed only, short sweeps."""
-    return DemoConfig(n_val=40, n_table1=12, split_seeds=(0, 1), scales=(0.86, 0.98),
+    return DemoConfig(n_val=32, n_table1=8, split_seeds=(0, 1), scales=(0.86, 0.98),
                       recall_targets=(0.5, 0.9), floor_draws=2000, all_seeds=False, quick=True)

@@ -244,7 +244,7 @@ def test_shipped_weights_are_package_data():
     text = (Path(__file__).parents[2] / "pyproject.toml").read_text()
     section = text.split("[tool.setuptools.package-data]", 1)[1].split("\n[", 1)[0]
     line = next(row for row in section.splitlines() if row.startswith('"hcp.demo"'))
-    for pattern in ("weights/*.pt", "weights/*.json"):
+    for pattern in ("weights/*.pt", "weights/*.json", "report_templates.md"):
         assert f'"{pattern}"' in line, pattern
 
 
