@@ -9,11 +9,8 @@ fields.
 
 from __future__ import annotations
 
-import functools
 import math
 import platform
-import re
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +19,19 @@ import torch
 
 from hcp.demo.config import RARE_CLASSES, VARIANTS, DemoConfig
 from hcp.demo.figures import PAPER_CLAIM
+from hcp.demo.summary_section import summary_section
+from hcp.demo.tables import (
+    beyond_noise,
+    concat,
+    json_ready,
+    markdown_table,
+    mean_std_table,
+    paired_change,
+    percent,
+    signed,
+    template,
+)
+from hcp.demo.tables import mean_std_cell as _ms
 from hcp.occ.synthetic import (
     CLASS_NAMES,
     SEMANTIC_KITTI_OCCUPIED_SHARE,
@@ -37,119 +47,8 @@ _METRICS = ("IoU", "Precision", "Recall", "mIoU")
 SMALL_HEADROOM = 0.02
 
 
-@functools.cache
-def _templates() -> dict[str, str]:
-    text = resources.files("hcp.demo").joinpath("report_templates.md").read_text("utf-8")
-    parts = re.split(r"^<!-- ([a-z0-9_]+) -->\n", text, flags=re.MULTILINE)
-    return {name: body.strip("\n") for name, body in zip(parts[1::2], parts[2::2], strict=True)}
-
-
-def template(name: str, **fields) -> str:
-    """The report snippet ``name`` of ``report_templates.md`` filled with ``fields``.
-
-    Examples
-    --------
-    >>> template("headroom_small").startswith("near zero")
-    True
-    """
-    return _templates()[name].format(**fields)
-
-
-def concat(frames: list[pd.DataFrame]) -> pd.DataFrame:
-    """``pd.concat`` that accepts an empty list or empty frames."""
-    frames = [f for f in frames if len(f)]
-    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
-
-
-def _cell(value, digits: int) -> str:
-    if isinstance(value, bool | np.bool_):
-        return "✓" if value else ""
-    if isinstance(value, float | np.floating):
-        return "–" if not math.isfinite(value) else f"{value:.{digits}f}"
-    return str(value)
-
-
-def markdown_table(frame: pd.DataFrame, digits: int = 2) -> str:
-    """A pipe table of ``frame`` (floats rounded to ``digits``, NaN as a dash, bools as ✓).
-
-    Examples
-    --------
-    >>> print(markdown_table(pd.DataFrame({"a": [1.234], "b": [True]})))
-    | a | b |
-    |---|---|
-    | 1.23 | ✓ |
-    """
-    header = "| " + " | ".join(str(c) for c in frame.columns) + " |"
-    rule = "|" + "|".join("---" for _ in frame.columns) + "|"
-    body = ["| " + " | ".join(_cell(v, digits) for v in row) + " |"
-            for row in frame.itertuples(index=False)]
-    return "\n".join([header, rule, *body])
-
-
-def _mean_std(values, digits: int) -> str:
-    values = np.asarray(values, dtype=np.float64)
-    values = values[np.isfinite(values)]
-    if values.size == 0:
-        return "–"
-    if values.size == 1:
-        return f"{values[0]:.{digits}f}"
-    return f"{values.mean():.{digits}f} ± {values.std(ddof=1):.{digits}f}"
-
-
-def mean_std_table(frame: pd.DataFrame, by, columns, digits: int = 2) -> pd.DataFrame:
-    """Per group of ``by`` (in order of appearance): "mean ± std" of each column over rows.
-
-    The std is the sample standard deviation (ddof 1); a single row gives its value alone.
-
-    Examples
-    --------
-    >>> frame = pd.DataFrame({"m": ["a", "a", "b"], "x": [1.0, 3.0, 2.0]})
-    >>> mean_std_table(frame, "m", ["x"], 1).values.tolist()
-    [['a', '2.0 ± 1.4'], ['b', '2.0']]
-    """
-    keys = [by] if isinstance(by, str) else list(by)
-    records = []
-    for key, part in frame.groupby(keys, sort=False):
-        key = key if isinstance(key, tuple) else (key,)
-        records.append({**dict(zip(keys, key, strict=True)),
-                        **{c: _mean_std(part[c].to_numpy(), digits) for c in columns}})
-    return pd.DataFrame(records)
-
-
-def _ms(entry: dict, field: str, digits: int = 3) -> str:
-    """"mean ± std" of a summary entry's ``field`` (``field_std`` beside it)."""
-    mean, std = entry.get(field), entry.get(f"{field}_std")
-    if mean is None or not np.isfinite(mean):
-        return "–"
-    if std is None or not np.isfinite(std):
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {std:.{digits}f}"
-
-
-def _percent(x: float) -> str:
-    return f"{100 * x:.1f} %"
-
-
 def _names(classes) -> str:
     return ", ".join(CLASS_NAMES[c] for c in classes) if len(classes) else "none"
-
-
-def _paired_change(table2: dict, key: str, reference: str) -> tuple[float, float, int]:
-    """Mean and std over split seeds of 100 (AvgSize[key] − AvgSize[reference]) / reference."""
-    new = np.asarray(table2[key]["per_seed"]["AvgSize"], dtype=np.float64)
-    old = np.asarray(table2[reference]["per_seed"]["AvgSize"], dtype=np.float64)
-    change = 100 * (new - old) / old
-    return float(change.mean()), float(change.std(ddof=1)) if change.size > 1 else math.nan, \
-        change.size
-
-
-def _signed(mean: float, std: float) -> str:
-    return f"{mean:+.2f}" + (f" ± {std:.2f}" if math.isfinite(std) else "")
-
-
-def _beyond_noise(mean: float, std: float, n: int, least: float = 0.0) -> bool:
-    spread = 2 * std / math.sqrt(n) if math.isfinite(std) else 0.0
-    return abs(mean) > max(spread, least)
 
 
 class ReportWriter:
@@ -231,9 +130,9 @@ class ReportWriter:
             "world", voxel_size=f"{train.voxel_size:g}", grid=" × ".join(map(str, shape)),
             downscale=f"{train.downscale:g}",
             camera=f"{round(1241 / train.downscale)} × {round(376 / train.downscale)}",
-            occluded=_percent(occluded_fraction), scored=_percent(float(scored.mean())),
-            occupied=_percent(self.summary["occupied_fraction"]),
-            groups="; ".join(f"{g} {_percent(ours[g])} ({_percent(theirs[g])})" for g in ours),
+            occluded=percent(occluded_fraction), scored=percent(float(scored.mean())),
+            occupied=percent(self.summary["occupied_fraction"]),
+            groups="; ".join(f"{g} {percent(ours[g])} ({percent(theirs[g])})" for g in ours),
             n_val=len(scenes), n_train=train.n_train, cached=scenes.cached,
             n_table1=self.config.n_table1, n_cal=self.n_cal, n_test=self.n_test,
             split_seeds=list(self.config.split_seeds)))
@@ -301,8 +200,8 @@ class ReportWriter:
         for metric in ("IoU", "mIoU"):
             difference = (full[metric] - base[metric]).to_numpy()
             std = float(difference.std(ddof=1)) if len(difference) > 1 else math.nan
-            parts.append(f"{metric} {_signed(float(difference.mean()), std)} points")
-            moves.append(np.sign(difference.mean()) if len(difference) > 1 and _beyond_noise(
+            parts.append(f"{metric} {signed(float(difference.mean()), std)} points")
+            moves.append(np.sign(difference.mean()) if len(difference) > 1 and beyond_noise(
                 float(difference.mean()), std, len(difference)) else 0)
         if len(base) < 2:
             verdict = "With one seed there is no spread to judge the difference by."
@@ -381,14 +280,14 @@ class ReportWriter:
         record["hcp_equals_cccp"], record["hcp_flagged"] = same, float(hcp.occupied.mean())
         if family == self.first:
             self.summary.update(hcp_equals_cccp=same, hcp_flagged=record["hcp_flagged"])
-        change, std, _ = _paired_change(result["table2"], "base/HCP", "base/CCCP")
+        change, std, _ = paired_change(result["table2"], "base/HCP", "base/CCCP")
         table2 = result["table2"]
         auc = "; ".join(f"{c} {v['geometric']:.3f} / {v['probability']:.3f}"
                         for c, v in head["rare_vs_empty_auc"].items())
         text = template(
             "table2_family", family=family, level=f"{head['occupied_alpha']:g}",
-            flagged=_percent(head["flagged_share"]), kept=_percent(head["occupied_share"]),
-            headroom_pct=_percent(head["cccp_mass_outside_gate"]),
+            flagged=percent(head["flagged_share"]), kept=percent(head["occupied_share"]),
+            headroom_pct=percent(head["cccp_mass_outside_gate"]),
             headroom=head["cccp_mass_outside_gate"], auc=auc,
             prediction=template("headroom_small" if head["cccp_mass_outside_gate"]
                                 < SMALL_HEADROOM else "headroom_large"),
@@ -399,9 +298,9 @@ class ReportWriter:
             voxel_table=markdown_table(view(result["voxel_split"])),
             outcome=template("outcome", hcp_size=_ms(table2["base/HCP"], "AvgSize"),
                              cccp_size=_ms(table2["base/CCCP"], "AvgSize"),
-                             change=_signed(change, std),
+                             change=signed(change, std),
                              paper_size=_ms(table2["base/HCP paper"], "AvgSize"),
-                             flagged_test=_percent(record["hcp_flagged"]), same=_percent(same)))
+                             flagged_test=percent(record["hcp_flagged"]), same=percent(same)))
         warnings = sorted(set(first["notes"]["base"]["warnings"]))
         if warnings:
             text += "\n\n" + template("unattainable", items="\n".join(f"* {w}" for w in warnings))
@@ -434,16 +333,16 @@ class ReportWriter:
         self.claim_lines = claim_lines
         self._set("tradeoff", template(
             "tradeoff", family=self.first,
-            targets=", ".join(_percent(t) for t in self.config.recall_targets),
-            argmax=", ".join(f"{n} {_percent(no_cp['base'][n])}" for n in rare),
+            targets=", ".join(percent(t) for t in self.config.recall_targets),
+            argmax=", ".join(f"{n} {percent(no_cp['base'][n])}" for n in rare),
             sweep=markdown_table(alpha_sweep, 3), rule=self.config.occupied_alpha_rule,
             even_size=f"{hcp['HCP even'].avgsize:.3f}",
             even_gap=f"{hcp['HCP even'].covgap:.3f}",
             paper_claim=PAPER_CLAIM, claims="\n".join(claim_lines),
-            iou_base=_percent(no_cp["base"]["iou"]),
-            iou_depth_up=_percent(no_cp["depth-up"]["iou"]),
-            best="; ".join(f"{r.rare_class} ({r.model}): target {_percent(r.target_recall)} → "
-                           f"IoU {100 * r.iou:.2f} % at recall {_percent(r.achieved_recall)}"
+            iou_base=percent(no_cp["base"]["iou"]),
+            iou_depth_up=percent(no_cp["depth-up"]["iou"]),
+            best="; ".join(f"{r.rare_class} ({r.model}): target {percent(r.target_recall)} → "
+                           f"IoU {100 * r.iou:.2f} % at recall {percent(r.achieved_recall)}"
                            for r in best.itertuples()) if len(best) else "none",
             tradeoff=markdown_table(tradeoff.drop(columns=["threshold"]) if len(tradeoff)
                                     else tradeoff, 3)))
@@ -495,77 +394,12 @@ class ReportWriter:
             weights={**records[self.first], "families": records},
             timings=dict(stages.stages), cpu_timings=dict(stages.cpu), wall_time_s=wall,
             cpu_time_s=cpu, scenes_cached=cached, out_dir=str(self.out))
-        self.summary = _json_ready(self.summary)
-        self.sections["summary"] = self._summary_section()
+        self.summary = json_ready(self.summary)
+        self.sections["summary"] = summary_section(
+            self.summary, self.config, self.n_cal, self.n_test,
+            getattr(self, "claim_lines", []), has_risk="risk" in self.sections)
         self._write()
         return self.summary
-
-    def _summary_section(self) -> str:
-        families, conclusions = [], []
-        for family, record in self.summary["families"].items():
-            t1, t2, voxel = record["table1"]["base"], record["table2"], record["voxel_split"]
-            floor = record["table2_floor"]
-            cell = {k.split("/")[1].replace(" ", "_"):
-                    f"{_ms(t2[k], 'CovGap')} / {_ms(t2[k], 'AvgSize')}"
-                    for k in ("base/SCP", "base/CCCP", "base/HCP", "base/HCP paper")}
-            families.append(template(
-                "summary_family", family=family, iou=_ms(t1, "IoU", 1), miou=_ms(t1, "mIoU", 1),
-                precision=_ms(t1, "Precision", 1), recall=_ms(t1, "Recall", 1),
-                headroom=record["headroom"]["cccp_mass_outside_gate"], **cell,
-                floor_scene=_ms(floor["scene"], "CovGap"),
-                floor_voxel=_ms(floor["voxel"], "CovGap"),
-                **{f"voxel_{m}": _ms(voxel[f"base/{m}"], "CovGap") for m in ("SCP", "CCCP",
-                                                                             "HCP")}))
-            conclusions.append(self._conclusion(family, record))
-        return template(
-            "summary", n_val=self.config.n_val, n_splits=len(self.config.split_seeds),
-            n_cal=self.n_cal, n_test=self.n_test, scale=self.config.scale,
-            n_table1=self.config.n_table1, family_lines="\n".join(families),
-            conclusion_lines="\n".join(conclusions),
-            risk_pointer=("section \"Per-scan guarantees\"" if "risk" in self.sections else
-                          "`hcp.risk`; this run has no per-scan section"),
-            paper_claim=PAPER_CLAIM,
-            claim_lines="; ".join(line.lstrip("* ").rstrip(".")
-                                  for line in getattr(self, "claim_lines", [])) or "–")
-
-    def _conclusion(self, family: str, record: dict) -> str:
-        t2, head = record["table2"], record["headroom"]["cccp_mass_outside_gate"]
-        change, std, n = _paired_change(t2, "base/HCP", "base/CCCP")
-        paper, paper_std, _ = _paired_change(t2, "base/HCP paper", "base/CCCP")
-        name = ("conclusion_equal" if not _beyond_noise(change, std, n, least=1.0) else
-                "conclusion_smaller" if change < 0 else "conclusion_larger")
-        text = template(name, family=family, change=_signed(abs(change) if name !=
-                                                             "conclusion_equal" else change, std),
-                        headroom=head, headroom_pct=100 * head,
-                        hcp_gap=_ms(t2["base/HCP"], "CovGap"),
-                        cccp_gap=_ms(t2["base/CCCP"], "CovGap"),
-                        paper_change=_signed(paper, paper_std),
-                        paper_gap=_ms(t2["base/HCP paper"], "CovGap"))
-        scp = np.asarray(t2["base/SCP"]["per_seed"]["CovGap"], dtype=np.float64)
-        cccp = np.asarray(t2["base/CCCP"]["per_seed"]["CovGap"], dtype=np.float64)
-        difference = scp - cccp
-        spread = float(difference.std(ddof=1)) if difference.size > 1 else math.nan
-        verdict = (("SCP's is larger beyond the split spread" if difference.mean() > 0 else
-                    "SCP's is smaller beyond the split spread")
-                   if _beyond_noise(float(difference.mean()), spread, difference.size)
-                   else "the two do not differ beyond the split spread")
-        return text + "\n" + template("conclusion_scp", family=family,
-                                      scp_gap=_ms(t2["base/SCP"], "CovGap"),
-                                      cccp_gap=_ms(t2["base/CCCP"], "CovGap"),
-                                      scp_verdict=verdict)
-
-
-def _json_ready(value):
-    """NaN / inf as None, numpy scalars as Python numbers, tuples as lists (strict JSON)."""
-    if isinstance(value, dict):
-        return {str(k): _json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _best_points(tradeoff: pd.DataFrame) -> pd.DataFrame:

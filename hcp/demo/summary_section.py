@@ -1,0 +1,74 @@
+"""The report's ``## Summary``: what each method achieved on each family, and the conclusion.
+
+Every sentence is a block of ``report_templates.md`` chosen and filled from the numbers of
+``summary.json`` (nothing here is hard-coded to one run's outcome).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hcp.demo.figures import PAPER_CLAIM
+from hcp.demo.tables import beyond_noise, paired_change, signed, template
+from hcp.demo.tables import mean_std_cell as _ms
+
+__all__ = ["summary_section"]
+
+
+def summary_section(summary: dict, config, n_cal: int, n_test: int, claim_lines: list[str],
+                    has_risk: bool) -> str:
+    """The report's ``## Summary`` (at most 20 lines), generated from ``summary.json``'s numbers."""
+    families, conclusions = [], []
+    for family, record in summary["families"].items():
+        t1, t2, voxel = record["table1"]["base"], record["table2"], record["voxel_split"]
+        floor = record["table2_floor"]
+        cell = {k.split("/")[1].replace(" ", "_"):
+                f"{_ms(t2[k], 'CovGap')} / {_ms(t2[k], 'AvgSize')}"
+                for k in ("base/SCP", "base/CCCP", "base/HCP", "base/HCP paper")}
+        families.append(template(
+            "summary_family", family=family, iou=_ms(t1, "IoU", 1), miou=_ms(t1, "mIoU", 1),
+            precision=_ms(t1, "Precision", 1), recall=_ms(t1, "Recall", 1),
+            headroom=record["headroom"]["cccp_mass_outside_gate"], **cell,
+            floor_scene=_ms(floor["scene"], "CovGap"),
+            floor_voxel=_ms(floor["voxel"], "CovGap"),
+            **{f"voxel_{m}": _ms(voxel[f"base/{m}"], "CovGap") for m in ("SCP", "CCCP",
+                                                                         "HCP")}))
+        conclusions.append(_conclusion(family, record))
+    return template(
+        "summary", n_val=config.n_val, n_splits=len(config.split_seeds),
+        n_cal=n_cal, n_test=n_test, scale=config.scale,
+        n_table1=config.n_table1, family_lines="\n".join(families),
+        conclusion_lines="\n".join(conclusions),
+        risk_pointer=("section \"Per-scan guarantees\"" if has_risk else
+                      "`hcp.risk`; this run has no per-scan section"),
+        paper_claim=PAPER_CLAIM,
+        claim_lines="; ".join(line.lstrip("* ").rstrip(".")
+                              for line in claim_lines) or "–")
+
+def _conclusion(family: str, record: dict) -> str:
+    t2, head = record["table2"], record["headroom"]["cccp_mass_outside_gate"]
+    change, std, n = paired_change(t2, "base/HCP", "base/CCCP")
+    paper, paper_std, _ = paired_change(t2, "base/HCP paper", "base/CCCP")
+    name = ("conclusion_equal" if not beyond_noise(change, std, n, least=1.0) else
+            "conclusion_smaller" if change < 0 else "conclusion_larger")
+    text = template(name, family=family, change=signed(abs(change) if name !=
+                                                         "conclusion_equal" else change, std),
+                    headroom=head, headroom_pct=100 * head,
+                    hcp_gap=_ms(t2["base/HCP"], "CovGap"),
+                    cccp_gap=_ms(t2["base/CCCP"], "CovGap"),
+                    paper_change=signed(paper, paper_std),
+                    paper_gap=_ms(t2["base/HCP paper"], "CovGap"))
+    scp = np.asarray(t2["base/SCP"]["per_seed"]["CovGap"], dtype=np.float64)
+    cccp = np.asarray(t2["base/CCCP"]["per_seed"]["CovGap"], dtype=np.float64)
+    difference = scp - cccp
+    spread = float(difference.std(ddof=1)) if difference.size > 1 else math.nan
+    verdict = (("SCP's is larger beyond the split spread" if difference.mean() > 0 else
+                "SCP's is smaller beyond the split spread")
+               if beyond_noise(float(difference.mean()), spread, difference.size)
+               else "the two do not differ beyond the split spread")
+    return text + "\n" + template("conclusion_scp", family=family,
+                                  scp_gap=_ms(t2["base/SCP"], "CovGap"),
+                                  cccp_gap=_ms(t2["base/CCCP"], "CovGap"),
+                                  scp_verdict=verdict)

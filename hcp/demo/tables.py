@@ -1,0 +1,139 @@
+"""Formatting the demo's report: its prose templates, pipe tables, "mean ± std" cells,
+strict JSON values."""
+
+from __future__ import annotations
+
+import functools
+import math
+import re
+from importlib import resources
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["template", "concat", "markdown_table", "mean_std_table", "mean_std_cell", "percent",
+           "signed", "beyond_noise", "paired_change", "json_ready"]
+
+
+@functools.cache
+def _templates() -> dict[str, str]:
+    text = resources.files("hcp.demo").joinpath("report_templates.md").read_text("utf-8")
+    parts = re.split(r"^<!-- ([a-z0-9_]+) -->\n", text, flags=re.MULTILINE)
+    return {name: body.strip("\n") for name, body in zip(parts[1::2], parts[2::2], strict=True)}
+
+
+def template(name: str, **fields) -> str:
+    """The report snippet ``name`` of ``report_templates.md`` filled with ``fields``.
+
+    Examples
+    --------
+    >>> template("headroom_small").startswith("near zero")
+    True
+    """
+    return _templates()[name].format(**fields)
+
+
+def concat(frames: list[pd.DataFrame]) -> pd.DataFrame:
+    """``pd.concat`` that accepts an empty list or empty frames."""
+    frames = [f for f in frames if len(f)]
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+
+
+def _cell(value, digits: int) -> str:
+    if isinstance(value, bool | np.bool_):
+        return "✓" if value else ""
+    if isinstance(value, float | np.floating):
+        return "–" if not math.isfinite(value) else f"{value:.{digits}f}"
+    return str(value)
+
+
+def markdown_table(frame: pd.DataFrame, digits: int = 2) -> str:
+    """A pipe table of ``frame`` (floats rounded to ``digits``, NaN as a dash, bools as ✓).
+
+    Examples
+    --------
+    >>> print(markdown_table(pd.DataFrame({"a": [1.234], "b": [True]})))
+    | a | b |
+    |---|---|
+    | 1.23 | ✓ |
+    """
+    header = "| " + " | ".join(str(c) for c in frame.columns) + " |"
+    rule = "|" + "|".join("---" for _ in frame.columns) + "|"
+    body = ["| " + " | ".join(_cell(v, digits) for v in row) + " |"
+            for row in frame.itertuples(index=False)]
+    return "\n".join([header, rule, *body])
+
+
+def _mean_std(values, digits: int) -> str:
+    values = np.asarray(values, dtype=np.float64)
+    values = values[np.isfinite(values)]
+    if values.size == 0:
+        return "–"
+    if values.size == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{values.mean():.{digits}f} ± {values.std(ddof=1):.{digits}f}"
+
+
+def mean_std_table(frame: pd.DataFrame, by, columns, digits: int = 2) -> pd.DataFrame:
+    """Per group of ``by`` (in order of appearance): "mean ± std" of each column over rows.
+
+    The std is the sample standard deviation (ddof 1); a single row gives its value alone.
+
+    Examples
+    --------
+    >>> frame = pd.DataFrame({"m": ["a", "a", "b"], "x": [1.0, 3.0, 2.0]})
+    >>> mean_std_table(frame, "m", ["x"], 1).values.tolist()
+    [['a', '2.0 ± 1.4'], ['b', '2.0']]
+    """
+    keys = [by] if isinstance(by, str) else list(by)
+    records = []
+    for key, part in frame.groupby(keys, sort=False):
+        key = key if isinstance(key, tuple) else (key,)
+        records.append({**dict(zip(keys, key, strict=True)),
+                        **{c: _mean_std(part[c].to_numpy(), digits) for c in columns}})
+    return pd.DataFrame(records)
+
+
+def mean_std_cell(entry: dict, field: str, digits: int = 3) -> str:
+    """"mean ± std" of a summary entry's ``field`` (``field_std`` beside it)."""
+    mean, std = entry.get(field), entry.get(f"{field}_std")
+    if mean is None or not np.isfinite(mean):
+        return "–"
+    if std is None or not np.isfinite(std):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def percent(x: float) -> str:
+    return f"{100 * x:.1f} %"
+
+
+def paired_change(table2: dict, key: str, reference: str) -> tuple[float, float, int]:
+    """Mean and std over split seeds of 100 (AvgSize[key] − AvgSize[reference]) / reference."""
+    new = np.asarray(table2[key]["per_seed"]["AvgSize"], dtype=np.float64)
+    old = np.asarray(table2[reference]["per_seed"]["AvgSize"], dtype=np.float64)
+    change = 100 * (new - old) / old
+    return float(change.mean()), float(change.std(ddof=1)) if change.size > 1 else math.nan, \
+        change.size
+
+
+def signed(mean: float, std: float) -> str:
+    return f"{mean:+.2f}" + (f" ± {std:.2f}" if math.isfinite(std) else "")
+
+
+def beyond_noise(mean: float, std: float, n: int, least: float = 0.0) -> bool:
+    spread = 2 * std / math.sqrt(n) if math.isfinite(std) else 0.0
+    return abs(mean) > max(spread, least)
+
+
+def json_ready(value):
+    """NaN / inf as None, numpy scalars as Python numbers, tuples as lists (strict JSON)."""
+    if isinstance(value, dict):
+        return {str(k): json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
