@@ -235,7 +235,7 @@ class DemoConfig:
         it); every conformal number is the mean ± std over them. The first one's split is
         the one the detailed sections (by range, trade-off, sweeps, scene) show.
     families : tuple of str
-        Network families evaluated (:data:`FAMILIES`; the first is the one the detailed
+        Network families evaluated (``FAMILIES``; the first is the one the detailed
         sections show and the top-level ``table1``/``table2`` keys of the summary hold).
     floor_draws : int
         Monte Carlo draws of the iid floor of CovGap.
