@@ -31,6 +31,7 @@ from hcp.demo.evaluation import (
     ssc_row,
     tradeoff_table,
 )
+from hcp.demo.per_scan import plot_risk_per_scan, risk_section, tree_section
 from hcp.demo.scenes import family_frames, load_scenes
 from hcp.demo.splits import CALIBRATED, SplitRunner
 from hcp.demo.training import build_network, default_weights_dir, family_dir, load_weights
@@ -132,7 +133,7 @@ def _cpu_seconds() -> float:
 _STAGES = ["validation scenes", "depth uncertainty (σ̂ head)", "occupancy networks (Table 1)",
            "conformal prediction (Table 2, first split)", "coverage by range",
            "α_o trade-off (Figure 4)", "λ sweep (Figure 5)", "one test scene",
-           "conformal prediction (Table 2, every split seed)"]
+           "per-scan guarantees", "label tree", "conformal prediction (Table 2, every split seed)"]
 
 def _family_weights(weights_dir, family: str, first_seed_only: bool):
     root = default_weights_dir() if weights_dir is None else Path(weights_dir)
@@ -315,7 +316,36 @@ def _run(config: DemoConfig, weights_dir, out: Path, progress: bool) -> dict:
         writer.scene(scene_frame)
         stages.end(["fig_scene.png"])
 
-        # 9. Every split seed (scene and voxel split), the floor, the headroom; Table 2.
+        # 9-10. Per-scan guarantees (risk control) and the label tree, per family, on the
+        # base model's first split.
+        stages.begin("per-scan guarantees")
+        risk, risk_tables = {}, []
+        for family in weights:
+            section = risk_section(*_section_inputs(runner, family, config),
+                                   epsilon=config.epsilon, model=f"base ({family})")
+            risk[family] = section.summary
+            table = section.table
+            plot_risk_per_scan(table, out / report.risk_figure_name(family, first),
+                               title=f"Per-scan gate miss rate of the rare classes, base "
+                                     f"model, {family} family")
+            table.insert(0, "family", family)
+            risk_tables.append(table)
+        writer.risk(risk, report.concat(risk_tables))
+        stages.end(["risk_per_scan.csv", *(report.risk_figure_name(f, first) for f in weights)])
+
+        stages.begin("label tree")
+        tree, tree_tables = {}, []
+        for family in weights:
+            rows_in, alpha_in, rare_in, level = _section_inputs(runner, family, config)
+            section = tree_section(rows_in, alpha_in, rare_in, occupied_alpha=level,
+                                   epsilon=config.epsilon, model=f"base ({family})")
+            tree[family] = section.summary
+            section.table.insert(0, "family", family)
+            tree_tables.append(section.table)
+        writer.tree(tree, report.concat(tree_tables))
+        stages.end(["tree_node_coverage.csv"])
+
+        # 11. Every split seed (scene and voxel split), the floor, the headroom; Table 2.
         stages.begin("conformal prediction (Table 2, every split seed)")
         conformal = runner.collect()
     del rows, detail, base, depth_up
@@ -334,6 +364,14 @@ def _run(config: DemoConfig, weights_dir, out: Path, progress: bool) -> dict:
     if progress:
         print(report.summary_text(summary))
     return summary
+
+
+def _section_inputs(runner, family: str, config: DemoConfig):
+    """The per-scan and tree sections' inputs: the base model's first-split rows, its targets,
+    the rare classes and Table 2's α_o (the even split's level as the headroom uses it)."""
+    first = runner.first[family]
+    level = runner.records[family][0]["headroom"]["occupied_alpha"]
+    return first["rows"]["base"], first["alpha"]["base"], list(RARE_CLASSES), float(level)
 
 
 def _scene_figure(hcp_base, scene_volumes: dict, scenes, val, shipped, scene_frame: int,

@@ -19,6 +19,7 @@ import torch
 
 from hcp.demo.config import RARE_CLASSES, VARIANTS, DemoConfig
 from hcp.demo.figures import PAPER_CLAIM
+from hcp.demo.per_scan import METHODS
 from hcp.demo.summary_section import summary_section
 from hcp.demo.tables import (
     beyond_noise,
@@ -39,7 +40,17 @@ from hcp.occ.synthetic import (
     occupied_share,
 )
 
+_ANSWERS = {"background_leaf": "empty leaf", "occupied_leaf": "occupied leaf",
+            "internal": "coarse node", "root": "root", "empty_set": "empty set"}
+
+
+def risk_figure_name(family: str, first: str) -> str:
+    """The per-scan figure of ``family`` (the first family's has the plain name)."""
+    return "fig_risk_per_scan.png" if family == first else f"fig_risk_per_scan_{family}.png"
+
+
 __all__ = ["concat", "markdown_table", "mean_std_table", "ReportWriter", "summary_text",
+           "risk_figure_name",
            "template"]
 
 _METRICS = ("IoU", "Precision", "Recall", "mIoU")
@@ -356,11 +367,59 @@ class ReportWriter:
         """Section 7: the scene figure."""
         self._set("scene", template("scene", frame=frame, family=self.first))
 
-    def section(self, key: str, text: str, summary: dict | None = None) -> None:
-        """Another stage's section (``risk``, ``tree``) and its summary entry."""
-        if summary is not None:
-            self.summary[key] = summary
-        self._set(key, text)
+    def risk(self, risk: dict, table: pd.DataFrame) -> None:
+        """Section 8: per-scan gate miss rates, voxel-level gate against risk control."""
+        self._csv(table, "risk_per_scan.csv")
+        self.summary["risk"] = risk
+        records = []
+        for family, part in risk.items():
+            for name, entry in part["classes"].items():
+                for key, label in METHODS.items():
+                    method = entry.get(key, {})
+                    every, holding = method.get("all_scans") or {}, \
+                        method.get("scans_with_class") or {}
+                    records.append({
+                        "family": family, "class": name, "method": label,
+                        "status": method.get("status"),
+                        "pooled miss rate": method.get("pooled_miss_rate"),
+                        "mean (all scans)": every.get("mean"),
+                        "above α_o (all)": every.get("share_above_target"),
+                        "scans with class": holding.get("n_scans"),
+                        "mean (with class)": holding.get("mean"),
+                        "above α_o (with class)": holding.get("share_above_target")})
+        frame = pd.DataFrame(records).astype(object).where(lambda f: f.notna(), float("nan"))
+        notes = sorted({f"{f}: {n}" for f, part in risk.items() for n in part.get("notes", [])})
+        figures = "\n\n".join(f"![per-scan miss rates, {f}]({risk_figure_name(f, self.first)})"
+                               for f in risk)
+        self._set("risk", template(
+            "risk", target=next(iter(risk.values()))["target"], table=markdown_table(frame, 3),
+            figures=figures, notes="\n".join(f"* {n}" for n in notes)))
+
+    def tree(self, tree: dict, table: pd.DataFrame) -> None:
+        """Section 9: SemanticKITTI's label tree against two-level HCP."""
+        self._csv(table, "tree_node_coverage.csv")
+        self.summary["tree"] = tree
+        records, nodes = [], []
+        for family, part in tree.items():
+            for method, entry in part.get("methods", {}).items():
+                answers = entry.get("answers", {})
+                records.append({"family": family, "method": method,
+                                "status": part.get("status"), "AvgSize": entry.get("AvgSize"),
+                                "CovGap": entry.get("CovGap"),
+                                **{label: answers.get(key) for key, label in _ANSWERS.items()}})
+            for node, entry in part.get("nodes", {}).items():
+                nodes.append({"family": family, "node": node, "support": entry.get("support"),
+                              "coverage": entry.get("coverage"),
+                              "target": entry.get("target_coverage"),
+                              "precision": entry.get("precision"),
+                              "two-level coverage": entry.get("two_level_coverage")})
+        notes = sorted({f"{f}: {n}" for f, part in tree.items() for n in part.get("notes", [])}
+                       | {f"{f}: {part['message']}" for f, part in tree.items()
+                          if part.get("message")})
+        self._set("tree", template(
+            "tree", table=markdown_table(pd.DataFrame(records).fillna(float("nan")), 3),
+            nodes=markdown_table(pd.DataFrame(nodes).fillna(float("nan")), 3),
+            notes="\n".join(f"* {n}" for n in notes)))
 
     def finish(self, stages, occluded_fraction: float, cached: int) -> dict:
         """Training curves, run details and the summary section; returns the summary dict."""

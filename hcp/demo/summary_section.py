@@ -41,6 +41,8 @@ def summary_section(summary: dict, config, n_cal: int, n_test: int, claim_lines:
         n_cal=n_cal, n_test=n_test, scale=config.scale,
         n_table1=config.n_table1, family_lines="\n".join(families),
         conclusion_lines="\n".join(conclusions),
+        section_lines="\n".join(line for line in (_risk_line(summary), _tree_line(summary))
+                                if line),
         risk_pointer=("section \"Per-scan guarantees\"" if has_risk else
                       "`hcp.risk`; this run has no per-scan section"),
         paper_claim=PAPER_CLAIM,
@@ -72,3 +74,57 @@ def _conclusion(family: str, record: dict) -> str:
                                   scp_gap=_ms(t2["base/SCP"], "CovGap"),
                                   cccp_gap=_ms(t2["base/CCCP"], "CovGap"),
                                   scp_verdict=verdict)
+
+
+def _share(value) -> str:
+    return "–" if value is None else f"{100 * value:.1f} %"
+
+
+def _number(value, digits: int = 3) -> str:
+    return "–" if value is None else f"{value:.{digits}f}"
+
+
+def _risk_line(summary: dict) -> str:
+    """One line: person's per-scan miss rates under both gates, per family."""
+    risk = summary.get("risk")
+    if not risk:
+        return ""
+    items = []
+    for family, part in risk.items():
+        person = part.get("classes", {}).get("person")
+        if not person:
+            continue
+        gate, control = person.get("voxel_gate", {}), person.get("risk_control", {})
+        every = [(m.get("all_scans") or {}) for m in (gate, control)]
+        items.append(template(
+            "risk_item", family=family, gate_mean=_number(every[0].get("mean")),
+            gate_share=_share(every[0].get("share_above_target")),
+            risk_mean=_number(every[1].get("mean")) if control.get("status") == "ok"
+            else f"not fitted ({control.get('status')})",
+            risk_share=_share(every[1].get("share_above_target"))))
+    if not items:
+        return ""
+    return template("risk_summary", target=next(iter(risk.values())).get("target"),
+                    items="; ".join(items))
+
+
+def _tree_line(summary: dict) -> str:
+    """One line: where predict_node answers, and the human node's coverage, per family."""
+    tree = summary.get("tree")
+    if not tree:
+        return ""
+    items = []
+    for family, part in tree.items():
+        method = part.get("methods", {}).get("HCP tree") or part.get("methods", {}).get("HCP")
+        if not method:
+            continue
+        human = part.get("nodes", {}).get("human", {})
+        rare = method.get("rare_answers", {}).get("person", {})
+        change = part.get("avgsize_change")
+        items.append(template(
+            "tree_item", family=family, internal=_share(method["answers"].get("internal")),
+            rare_internal=_share(rare.get("internal")),
+            human_coverage=_number(human.get("coverage")),
+            human_target=_number(human.get("target_coverage")),
+            change="–" if change is None else f"{change:+.4f}"))
+    return template("tree_summary", items="; ".join(items)) if items else ""

@@ -31,9 +31,10 @@ TABLES = ["table1_ssc.csv", "table1_ssc_per_seed.csv", "table1_by_range.csv", "t
           "table2_voxel_split_coverage.csv",
           "table3_coverage_by_range.csv", "table3_coverage_by_visibility.csv",
           "fig4_tradeoff.csv", "fig4_occupied_alpha.csv", "fig5_scale_sweep.csv",
-          "sigma_head.csv"]
+          "sigma_head.csv", "risk_per_scan.csv", "tree_node_coverage.csv"]
 FIGURES = ["fig4_tradeoff.png", "fig4_occupied_alpha.png", "fig5_scale_sweep.png",
-           "fig_scene.png", "fig_training.png"]
+           "fig_scene.png", "fig_training.png", "fig_risk_per_scan.png",
+           "fig_risk_per_scan_voxformer-like.png"]
 
 
 # The quick preset made smaller still for the tests: 24 scenes, Table 1 on 6.
@@ -75,7 +76,8 @@ def test_quick_run_writes_every_table_and_figure(quick_run):
     assert len(summary_lines.splitlines()) <= 18  # + heading and blank line: at most 20
     for heading in ["The world and the protocol", "Table 1 analogue", "Table 2 analogue",
                     "Coverage and set size by range", "α_o trade-off", "Figure 4 analogue",
-                    "Figure 5 analogue", "One test scene", "Training curves"]:
+                    "Figure 5 analogue", "One test scene", "Per-scan guarantees",
+                    "The label tree", "Training curves"]:
         assert heading in report, heading
     assert "the lead" not in report
     # the report warns exactly when the world's code changed since the weights were trained
@@ -208,6 +210,17 @@ def test_summary_schema_has_both_families_with_their_tables(small_summary):
             assert _finite(claim[field]), field
     assert summary["table2"] == summary["families"]["default"]["table2"]
     assert summary["table1"] == summary["families"]["default"]["table1"]
+    for key in ("risk", "tree"):
+        assert list(summary[key]) == ["default", "voxformer-like"], key
+    for family in summary["families"]:
+        person = summary["risk"][family]["classes"]["person"]
+        assert person["voxel_gate"]["status"] == "ok"
+        assert 0 <= person["voxel_gate"]["all_scans"]["mean"] <= 1
+        # 7 calibration scenes cannot certify α_o = 0.1 < 1/(7 + 1): risk control says so
+        assert person["risk_control"]["status"] == "refused"
+        assert person["risk_control"]["min_alpha"] == pytest.approx(1 / 8)
+        assert summary["tree"][family]["status"] == "ok"
+        assert 0 <= summary["tree"][family]["methods"]["HCP tree"]["answers"]["internal"] <= 1
 
 
 def test_summary_section_states_the_numbers_of_the_tables(small_summary):
@@ -220,6 +233,7 @@ def test_summary_section_states_the_numbers_of_the_tables(small_summary):
         assert f"headroom {record['headroom']['cccp_mass_outside_gate']:.3f}" in head
         assert f"**{family}" in head
     assert "+45 % person occupied recall" in head
+    assert "**Per-scan" in head and "**Label tree**" in head
 
 
 # -- the shipped weights ----------------------------------------------------------------------
