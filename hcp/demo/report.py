@@ -298,7 +298,7 @@ class ReportWriter:
         text = template(
             "table2_family", family=family, level=f"{head['occupied_alpha']:g}",
             flagged=percent(head["flagged_share"]), kept=percent(head["occupied_share"]),
-            headroom_pct=percent(head["cccp_mass_outside_gate"]),
+            headroom_pct=f"{100 * head['cccp_mass_outside_gate']:.2f} %",
             headroom=head["cccp_mass_outside_gate"], auc=auc,
             prediction=template("headroom_small" if head["cccp_mass_outside_gate"]
                                 < SMALL_HEADROOM else "headroom_large"),
