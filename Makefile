@@ -49,7 +49,8 @@ docs: $(DOCS_STAMP)
 
 # The demo figures shown in docs/demo.md: a default `make demo` run (seed 0), copied to
 # docs/figures/ (committed, small). Re-run it when the demo changes.
-DOCS_FIGURES := fig4_occupied_alpha fig4_tradeoff fig5_scale_sweep fig_scene fig_training
+DOCS_FIGURES := fig4_occupied_alpha fig4_tradeoff fig5_scale_sweep fig_scene fig_training \
+	fig_risk_per_scan
 docs-figures: demo
 	mkdir -p docs/figures
 	for f in $(DOCS_FIGURES); do cp demo_out/$$f.png docs/figures/; done
