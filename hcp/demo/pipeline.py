@@ -31,7 +31,12 @@ from hcp.demo.evaluation import (
     ssc_row,
     tradeoff_table,
 )
-from hcp.demo.per_scan import plot_risk_per_scan, risk_section, tree_section
+from hcp.demo.per_scan import (
+    aggregate_risk,
+    plot_risk_per_scan,
+    risk_section,
+    tree_section,
+)
 from hcp.demo.scenes import family_frames, load_scenes
 from hcp.demo.splits import CALIBRATED, SplitRunner
 from hcp.demo.training import build_network, default_weights_dir, family_dir, load_weights
@@ -330,8 +335,7 @@ def _run(config: DemoConfig, weights_dir, out: Path, progress: bool) -> dict:
                                      f"model, {family} family")
             table.insert(0, "family", family)
             risk_tables.append(table)
-        writer.risk(risk, report.concat(risk_tables))
-        stages.end(["risk_per_scan.csv", *(report.risk_figure_name(f, first) for f in weights)])
+        stages.end([report.risk_figure_name(f, first) for f in weights])
 
         stages.begin("label tree")
         tree, tree_tables = {}, []
@@ -350,13 +354,17 @@ def _run(config: DemoConfig, weights_dir, out: Path, progress: bool) -> dict:
         conformal = runner.collect()
     del rows, detail, base, depth_up
     writer.table2(conformal)
+    for family in weights:  # the per-scan numbers over every split seed, the first's in front
+        risk[family]["over_splits"] = aggregate_risk(
+            [risk[family]] + [r["risk"] for r in conformal[family]["per_seed"] if "risk" in r])
+    writer.risk(risk, report.concat(risk_tables))
     claim = {f: conformal[f]["figure4"] for f in weights}
     figures.plot_tradeoff(tradeoff_frame, no_cp, config.recall_targets,
                           out / "fig4_tradeoff.png", claim=claim[first], family=first)
     writer.tradeoff(alpha_sweep, tradeoff_frame, no_cp, base_results, claim)
     stages.end(["table2_cp.csv", "table2_splits.csv", "table2_class_coverage.csv",
-                "table2_alpha.csv", "table2_voxel_split_coverage.csv", "fig4_tradeoff.png",
-                "fig4_tradeoff.csv", "fig4_occupied_alpha.csv"])
+                "risk_per_scan.csv", "table2_alpha.csv", "table2_voxel_split_coverage.csv",
+                "fig4_tradeoff.png", "fig4_tradeoff.csv", "fig4_occupied_alpha.csv"])
 
     summary = writer.finish(stages, occluded_fraction, scenes.cached)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True,

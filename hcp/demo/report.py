@@ -29,6 +29,7 @@ from hcp.demo.tables import (
     mean_std_table,
     paired_change,
     percent,
+    risk_spread_frame,
     signed,
     template,
 )
@@ -50,8 +51,7 @@ def risk_figure_name(family: str, first: str) -> str:
 
 
 __all__ = ["concat", "markdown_table", "mean_std_table", "ReportWriter", "summary_text",
-           "risk_figure_name",
-           "template"]
+           "risk_figure_name", "template"]
 
 _METRICS = ("IoU", "Precision", "Recall", "mIoU")
 #: Headroom below this share of CCCP's set entries outside the gate counts as "near zero".
@@ -388,11 +388,14 @@ class ReportWriter:
                         "mean (with class)": holding.get("mean"),
                         "above α_o (with class)": holding.get("share_above_target")})
         frame = pd.DataFrame(records).astype(object).where(lambda f: f.notna(), float("nan"))
+        spread = risk_spread_frame(risk)
         notes = sorted({f"{f}: {n}" for f, part in risk.items() for n in part.get("notes", [])})
         figures = "\n\n".join(f"![per-scan miss rates, {f}]({risk_figure_name(f, self.first)})"
                                for f in risk)
         self._set("risk", template(
             "risk", target=next(iter(risk.values()))["target"], table=markdown_table(frame, 3),
+            n_splits=next(iter(risk.values())).get("over_splits", {}).get("n_splits", 1),
+            spread_table=markdown_table(spread, 3) if len(spread) else "",
             figures=figures, notes="\n".join(f"* {n}" for n in notes)))
 
     def tree(self, tree: dict, table: pd.DataFrame) -> None:

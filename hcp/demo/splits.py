@@ -24,6 +24,7 @@ from hcp.demo.evaluation import (
     non_vacuous_classes,
     voxel_split_rows,
 )
+from hcp.demo.per_scan import risk_section
 from hcp.occ.synthetic import CLASS_NAMES
 from hcp.tradeoff import gate_headroom, geometry_scores
 
@@ -44,7 +45,9 @@ def split_record(scene_rows: dict, calibration: np.ndarray, test: np.ndarray, se
                  config: DemoConfig, full: bool) -> tuple[dict, dict | None]:
     """One split seed of one family: Table 2 on the scene split and the voxel split, the iid
     floor of both, HCP's gate against the argmax (Figure 4's claim) and, for ``full``, the
-    headroom and the first split's complete results (returned second)."""
+    headroom and the first split's complete results (returned second); for the other seeds,
+    the per-scan miss rates of :func:`hcp.demo.per_scan.risk_section` (``record["risk"]``:
+    the first split's are computed by the pipeline, with its figure)."""
     common = dict(rare_classes=RARE_CLASSES, rule=config.occupied_alpha_rule,
                   epsilon=config.epsilon)
     split = {m: scene_rows[m].split(calibration, test) for m in CALIBRATED}
@@ -70,6 +73,10 @@ def split_record(scene_rows: dict, calibration: np.ndarray, test: np.ndarray, se
     voxel_results, _ = conformal_methods(voxel, alpha["base"], model="base",
                                          non_vacuous=non_vacuous["base"],
                                          methods=_VOXEL_METHODS, tables=full, **common)
+    level = config.occupied_alpha_rule
+    rare = notes["base"]["rare_classes"]
+    if level == "even":  # the even split's gate at the rare classes' mean α_y
+        level = float(even_occupied_alpha(np.array([np.mean(alpha["base"][rare])]))[0])
     record = {"seed": int(seed),
               "table2": {f"{r.model}/{r.name}": _numbers(r) for r in results},
               "voxel_split": {f"base/{r.name}": _numbers(r) for r in voxel_results},
@@ -77,12 +84,11 @@ def split_record(scene_rows: dict, calibration: np.ndarray, test: np.ndarray, se
                         "voxel": _floor(voxel, alpha["base"], config, seed)},
               "figure4": claim}
     del voxel
-    if not full:
+    if not full:  # the per-scan miss rates (the first split's come with its figure)
+        record["risk"] = risk_section(base, alpha["base"], list(RARE_CLASSES),
+                                      occupied_alpha=float(level), epsilon=config.epsilon,
+                                      model="base").summary
         return record, None
-    level = config.occupied_alpha_rule
-    rare = notes["base"]["rare_classes"]
-    if level == "even":  # the even split's gate at the rare classes' mean α_y
-        level = float(even_occupied_alpha(np.array([np.mean(alpha["base"][rare])]))[0])
     table = gate_headroom(base.calibration_probabilities, base.calibration_labels,
                           rare_classes=rare, alpha=alpha["base"],
                           occupied_alpha=[float(level)], epsilon=config.epsilon)

@@ -85,14 +85,30 @@ def _number(value, digits: int = 3) -> str:
 
 
 def _risk_line(summary: dict) -> str:
-    """One line: person's per-scan miss rates under both gates, per family."""
+    """One line: person's per-scan miss rates under both gates, per family (mean ± std over
+    the split seeds when the run has them, else the first split's)."""
     risk = summary.get("risk")
     if not risk:
         return ""
-    items = []
+    items, n_splits = [], 1
     for family, part in risk.items():
+        over = part.get("over_splits", {})
+        person_over = over.get("classes", {}).get("person")
         person = part.get("classes", {}).get("person")
         if not person:
+            continue
+        if person_over:
+            n_splits = over["n_splits"]
+            numbers = []
+            for key in ("voxel_gate", "risk_control"):
+                entry = person_over.get(key, {})
+                numbers.append((_spread(entry.get("mean_miss_rate", {}), _number),
+                                _spread(entry.get("share_above_target", {}), _share),
+                                entry.get("n_ok", 0)))
+            items.append(template(
+                "risk_item", family=family, gate_mean=numbers[0][0], gate_share=numbers[0][1],
+                risk_mean=numbers[1][0] if numbers[1][2] else "not fitted",
+                risk_share=numbers[1][1]))
             continue
         gate, control = person.get("voxel_gate", {}), person.get("risk_control", {})
         every = [(m.get("all_scans") or {}) for m in (gate, control)]
@@ -105,7 +121,15 @@ def _risk_line(summary: dict) -> str:
     if not items:
         return ""
     return template("risk_summary", target=next(iter(risk.values())).get("target"),
-                    items="; ".join(items))
+                    n_splits=n_splits, items="; ".join(items))
+
+
+def _spread(entry: dict, show) -> str:
+    """``{"mean", "std"}`` shown by ``show`` as "m ± s"."""
+    mean, std = entry.get("mean"), entry.get("std")
+    if mean is None:
+        return "–"
+    return show(mean) if std is None else f"{show(mean)} ± {show(std)}"
 
 
 def _tree_line(summary: dict) -> str:

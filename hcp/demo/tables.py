@@ -11,8 +11,10 @@ from importlib import resources
 import numpy as np
 import pandas as pd
 
+from hcp.demo.per_scan import METHODS
+
 __all__ = ["template", "concat", "markdown_table", "mean_std_table", "mean_std_cell", "percent",
-           "signed", "beyond_noise", "paired_change", "json_ready"]
+           "signed", "beyond_noise", "paired_change", "json_ready", "risk_spread_frame"]
 
 
 @functools.cache
@@ -137,3 +139,45 @@ def json_ready(value):
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
+
+def _plus_minus(spread: dict) -> str:
+    """``{"mean", "std"}`` as "m ± s" (3 decimals; "–" where undefined)."""
+    mean, std = spread.get("mean"), spread.get("std")
+    if mean is None:
+        return "–"
+    return f"{mean:.3f}" if std is None else f"{mean:.3f} ± {std:.3f}"
+
+
+def risk_spread_frame(risk: dict) -> pd.DataFrame:
+    """The per-scan numbers over every split seed (``risk[family]["over_splits"]``, from
+    :func:`hcp.demo.per_scan.aggregate_risk`) as one row per family, class and method.
+
+    Examples
+    --------
+    >>> entry = {"n_ok": 2, "mean_miss_rate": {"mean": 0.1, "std": 0.02},
+    ...          "share_above_target": {"mean": 0.2, "std": None},
+    ...          "share_above_target_with_class": {"mean": None, "std": None},
+    ...          "pooled_miss_rate": {"mean": 0.05, "std": 0.01}}
+    >>> risk = {"f": {"over_splits": {"n_splits": 2, "classes": {"person": {
+    ...     "voxel_gate": entry}}}}}
+    >>> risk_spread_frame(risk).iloc[0].tolist()
+    ['f', 'person', 'voxel-level gate', '2 of 2', '0.100 ± 0.020', '0.200', '–', '0.050 ± 0.010']
+    """
+    records = []
+    for family, part in risk.items():
+        over = part.get("over_splits", {})
+        for name, entry in over.get("classes", {}).items():
+            for key, label in METHODS.items():
+                if key not in entry:
+                    continue
+                method = entry[key]
+                records.append({
+                    "family": family, "class": name, "method": label,
+                    "splits fitted": f"{method['n_ok']} of {over['n_splits']}",
+                    "mean miss rate (all scans)": _plus_minus(method["mean_miss_rate"]),
+                    "above α_o (all)": _plus_minus(method["share_above_target"]),
+                    "above α_o (with class)": _plus_minus(
+                        method["share_above_target_with_class"]),
+                    "pooled miss rate": _plus_minus(method["pooled_miss_rate"])})
+    return pd.DataFrame(records)

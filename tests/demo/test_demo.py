@@ -219,6 +219,11 @@ def test_summary_schema_has_both_families_with_their_tables(small_summary):
         # 7 calibration scenes cannot certify α_o = 0.1 < 1/(7 + 1): risk control says so
         assert person["risk_control"]["status"] == "refused"
         assert person["risk_control"]["min_alpha"] == pytest.approx(1 / 8)
+        over = summary["risk"][family]["over_splits"]  # every split seed, the first included
+        assert over["n_splits"] == len(summary["split_seeds"])
+        gate = over["classes"]["person"]["voxel_gate"]
+        assert gate["n_ok"] == over["n_splits"]
+        assert 0 <= gate["mean_miss_rate"]["mean"] <= 1 and _finite(gate["mean_miss_rate"]["std"])
         assert summary["tree"][family]["status"] == "ok"
         assert 0 <= summary["tree"][family]["methods"]["HCP tree"]["answers"]["internal"] <= 1
 
