@@ -357,10 +357,11 @@ def risk_section(rows: Any, alpha: Any, rare_classes: Sequence[int],
     >>> P = rng.dirichlet(np.ones(3), size=1200) * 0.4
     >>> P[np.arange(1200), y] += 0.6
     >>> index, visible = np.zeros(600, dtype=np.int64), np.ones(600, dtype=bool)
+    >>> blocks = np.arange(0, 601, 30)  # 20 scans of 30 voxels on each side
     >>> rows = VoxelRows(P[:600], y[:600], index, visible, P[600:], y[600:], index, visible,
-    ...                  test_frames=np.arange(20), test_offsets=np.arange(0, 601, 30))
-    >>> section = risk_section(rows, np.full(3, 0.2), [2], 0.1, class_names=["e", "a", "b"],
-    ...                        calibration_offsets=np.arange(0, 601, 30))
+    ...                  test_frames=np.arange(20), test_offsets=blocks,
+    ...                  calibration_frames=np.arange(20), calibration_offsets=blocks)
+    >>> section = risk_section(rows, np.full(3, 0.2), [2], 0.1, class_names=["e", "a", "b"])
     >>> section.summary["classes"]["b"]["risk_control"]["status"]
     'ok'
     >>> sorted(set(section.table["method"]))
@@ -745,7 +746,9 @@ def tree_section(rows: Any, alpha: Any, rare_classes: Sequence[int], *,
     >>> P[np.arange(4000), y] += 0.7
     >>> index, visible = np.zeros(2000, dtype=np.int64), np.ones(2000, dtype=bool)
     >>> rows = VoxelRows(P[:2000], y[:2000], index, visible, P[2000:], y[2000:], index,
-    ...                  visible, test_frames=np.arange(4), test_offsets=np.arange(0, 2001, 500))
+    ...                  visible, test_frames=np.arange(4), test_offsets=np.arange(0, 2001, 500),
+    ...                  calibration_frames=np.arange(4),
+    ...                  calibration_offsets=np.arange(0, 2001, 500))
     >>> section = tree_section(rows, np.full(20, 0.1), [6, 7])
     >>> section.summary["gated_nodes"]
     ['occupied', 'human']
