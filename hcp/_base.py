@@ -423,6 +423,20 @@ class ConformalClassifierMixin(BaseEstimator):
         object; nothing by default."""
         return fitted
 
+    def saved_params(self) -> dict[str, Any]:
+        """The constructor parameters a saved file holds (all but ``estimator``), in the form
+        JSON can hold: a score object becomes its name and parameters (a custom one, which has
+        no name, is refused with a ``ValueError``).
+
+        Examples
+        --------
+        >>> import hcp
+        >>> from hcp.score_objects import RAPS
+        >>> hcp.SplitConformalClassifier(score=RAPS(penalty=0.1)).saved_params()
+        {'alpha': 0.1, 'score': 'raps', 'score_params': {'penalty': 0.1}}
+        """
+        return {k: v for k, v in self.get_params(deep=False).items() if k != "estimator"}
+
     def to_json(self) -> str:
         """Serialize parameters and fitted state to JSON (no pickle; ``estimator`` is not saved).
 

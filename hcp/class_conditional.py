@@ -5,16 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from hcp._groups import GROUP_ATTRIBUTES, check_group_state
-from hcp._label_scores import (
-    LabelScoreClassifier,
-    check_score,
-    true_label_scores,
-    true_label_scores_on_device,
-)
+from hcp._label_scores import LabelScoreClassifier
 from hcp._validation import check_class_alpha
-from hcp.calibration import CalibrationStage, float16_codes
+from hcp.calibration import CalibrationStage
 from hcp.persistence import (
-    LOWEST_LABEL_SCORE,
     check_infinite_where,
     check_lowest_score,
     check_same,
@@ -23,6 +17,7 @@ from hcp.persistence import (
     saved_counts,
 )
 from hcp.quantile import conformal_ranks
+from hcp.score_objects import LabelScore
 
 __all__ = ["ClassConditionalConformalClassifier"]
 
@@ -31,21 +26,19 @@ class _PerClassStage(CalibrationStage):
     groups_are_labels = True
     codes_plane_rows = True
 
-    def __init__(self, model, params: dict, alphas: np.ndarray):
-        self.model, self.params, self.alphas = model, params, alphas
+    def __init__(self, model, score: LabelScore, alphas: np.ndarray):
+        self.model, self.score, self.alphas = model, score, alphas
         self.n_groups = alphas.shape[0]
 
     def score_rows(self, probabilities, labels):
-        scores = true_label_scores(self.model.score, self.params, probabilities, labels)
-        return scores, labels, None
+        return self.score.true_label_scores(probabilities, labels), labels, None
 
     def code_rows(self, probabilities, labels):
-        if self.model.score != "lac" or probabilities.dtype != np.float16:
-            return None
-        return float16_codes(probabilities, labels), labels, None
+        codes = self.score.float16_codes(probabilities, labels)
+        return None if codes is None else (codes, labels, None)
 
     def score_rows_on_device(self, probabilities, labels, xp):
-        scores = true_label_scores_on_device(self.model.score, probabilities, labels, xp)
+        scores = self.score.device_true_label_scores(probabilities, labels, xp)
         if scores is None:
             return super().score_rows_on_device(probabilities, labels, xp)
         return scores, labels, None
@@ -72,8 +65,9 @@ class ClassConditionalConformalClassifier(LabelScoreClassifier):
         A fitted classifier. ``None`` means ``X`` already holds ``(n, K)`` probabilities.
     alpha : float or array of length K
         Target error rate per class, in (0, 1).
-    score : {"lac", "aps", "raps", "topk"}
-        Conformity score (see :mod:`hcp.scores`).
+    score : {"lac", "aps", "raps", "topk"} or hcp.score_objects.LabelScore
+        Conformity score: a name (see :mod:`hcp.scores`) or a score object
+        (:mod:`hcp.score_objects`, e.g. ``APS(randomized=True)``, or a custom subclass).
     score_params : dict or None
         Extra score arguments (see :class:`hcp.SplitConformalClassifier`).
 
@@ -111,7 +105,7 @@ class ClassConditionalConformalClassifier(LabelScoreClassifier):
     _optional_fitted_attributes = GROUP_ATTRIBUTES
 
     def _check_params(self, n_classes: int) -> dict:
-        check_score(self.score, self.score_params)
+        self._score()
         return {"alpha_": check_class_alpha(self.alpha, n_classes)}
 
     def _check_fitted_state(self, fitted: dict, derived: dict) -> None:
@@ -128,15 +122,15 @@ class ClassConditionalConformalClassifier(LabelScoreClassifier):
                 f"{fitted['n_calibration_']}"
             )
         check_infinite_where(thresholds, conformal_ranks(counts, alpha) > counts, "thresholds_")
-        check_lowest_score(thresholds, LOWEST_LABEL_SCORE, "thresholds_",
-                           f"a {self.score!r} score")
+        score = self._score()
+        check_lowest_score(thresholds, score.lowest(k), "thresholds_",
+                           f"a {score.name or type(score).__name__!r} score")
         fitted.update(thresholds_=thresholds, alpha_=alpha, class_counts_=counts)
         check_group_state(fitted, thresholds, counts,
                           lambda cell_counts: conformal_ranks(cell_counts, alpha))
 
     def _stages(self, n_classes: int):
-        params = check_score(self.score, self.score_params)
-        return [_PerClassStage(self, params, self.alpha_)]
+        return [_PerClassStage(self, self._score(), self.alpha_)]
 
     def _thresholds(self):
         return self.thresholds_

@@ -263,7 +263,7 @@ def _object_fields(payload: Any, field: str, expected: list[str] | tuple[str, ..
 def dumps(model: Any) -> str:
     """Serialize a fitted estimator's parameters and fitted state (``estimator`` is not saved)."""
     model._check_fitted()
-    params = {k: v for k, v in model.get_params(deep=False).items() if k != "estimator"}
+    params = model.saved_params()
     fitted = {name: getattr(model, name) for name in model._fitted_attributes}
     payload = {
         "format": FORMAT,

@@ -698,6 +698,10 @@ class ConformalRiskControl(BaseEstimator):
                 f"probability at least {1 - self.delta!r} over the calibration")
 
     # -- persistence -------------------------------------------------------------------------
+    def saved_params(self) -> dict[str, Any]:
+        """The constructor parameters a saved file holds (see :mod:`hcp.persistence`)."""
+        return self.get_params(deep=False)
+
     def to_json(self) -> str:
         """The parameters and the certificate as JSON (see :mod:`hcp.persistence`)."""
         from hcp import persistence

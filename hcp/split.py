@@ -5,16 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 from hcp._groups import GROUP_ATTRIBUTES, check_group_state
-from hcp._label_scores import (
-    LabelScoreClassifier,
-    check_score,
-    true_label_scores,
-    true_label_scores_on_device,
-)
+from hcp._label_scores import LabelScoreClassifier
 from hcp._validation import check_alpha
-from hcp.calibration import CalibrationStage, float16_codes
-from hcp.persistence import LOWEST_LABEL_SCORE, check_infinite_where, check_lowest_score, register
+from hcp.calibration import CalibrationStage
+from hcp.persistence import check_infinite_where, check_lowest_score, register
 from hcp.quantile import conformal_rank
+from hcp.score_objects import LabelScore
 
 __all__ = ["SplitConformalClassifier"]
 
@@ -23,19 +19,18 @@ class _MarginalStage(CalibrationStage):
     n_groups = 1
     codes_plane_rows = True
 
-    def __init__(self, model: SplitConformalClassifier, params: dict, alpha: float):
-        self.model, self.params, self.alpha = model, params, alpha
+    def __init__(self, model: SplitConformalClassifier, score: LabelScore, alpha: float):
+        self.model, self.score, self.alpha = model, score, alpha
 
     def score_rows(self, probabilities, labels):
-        return true_label_scores(self.model.score, self.params, probabilities, labels), None, None
+        return self.score.true_label_scores(probabilities, labels), None, None
 
     def code_rows(self, probabilities, labels):
-        if self.model.score != "lac" or probabilities.dtype != np.float16:
-            return None
-        return float16_codes(probabilities, labels), None, None
+        codes = self.score.float16_codes(probabilities, labels)
+        return None if codes is None else (codes, None, None)
 
     def score_rows_on_device(self, probabilities, labels, xp):
-        scores = true_label_scores_on_device(self.model.score, probabilities, labels, xp)
+        scores = self.score.device_true_label_scores(probabilities, labels, xp)
         if scores is None:
             return super().score_rows_on_device(probabilities, labels, xp)
         return scores, None, None
@@ -61,10 +56,11 @@ class SplitConformalClassifier(LabelScoreClassifier):
         A fitted classifier. ``None`` means ``X`` already holds ``(n, K)`` probabilities.
     alpha : float
         Target error rate in (0, 1).
-    score : {"lac", "aps", "raps", "topk"}
-        Conformity score (see :mod:`hcp.scores`).
+    score : {"lac", "aps", "raps", "topk"} or hcp.score_objects.LabelScore
+        Conformity score: a name (see :mod:`hcp.scores`) or a score object
+        (:mod:`hcp.score_objects`, e.g. ``APS(randomized=True)``, or a custom subclass).
     score_params : dict or None
-        Extra score arguments: ``randomized``/``random_state`` (aps, raps), ``penalty``/``k_reg``
+        Extra arguments of a named score (``None`` with a score object): ``randomized``/``random_state`` (aps, raps), ``penalty``/``k_reg``
         (raps). ``random_state`` is None or a non-negative int: the randomized scores' uniforms
         are a function of the row and this key (:func:`hcp.scores.score_uniforms`), so a fixed
         seed reproduces the sets in every batch and stream and keeps the coverage guarantee.
@@ -114,7 +110,7 @@ class SplitConformalClassifier(LabelScoreClassifier):
         super()._finish_groups(thresholds[0], counts[0], fallback[0])
 
     def _check_params(self, n_classes: int) -> dict:
-        check_score(self.score, self.score_params)
+        self._score()
         check_alpha(self.alpha)
         return {}
 
@@ -141,12 +137,12 @@ class SplitConformalClassifier(LabelScoreClassifier):
         check_infinite_where(np.array([threshold]), np.array([infinite]), "threshold_")
         check_group_state(fitted, np.array([threshold]), np.array([n]),
                           lambda counts: [conformal_rank(int(counts[0]), alpha)])
-        check_lowest_score(np.array([threshold]), LOWEST_LABEL_SCORE, "threshold_",
-                           f"a {self.score!r} score")
+        score = self._score()
+        check_lowest_score(np.array([threshold]), score.lowest(fitted["n_classes_"]),
+                           "threshold_", f"a {score.name or type(score).__name__!r} score")
 
     def _stages(self, n_classes: int):
-        params = check_score(self.score, self.score_params)
-        return [_MarginalStage(self, params, check_alpha(self.alpha))]
+        return [_MarginalStage(self, self._score(), check_alpha(self.alpha))]
 
     def _thresholds(self):
         return self.threshold_

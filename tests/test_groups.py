@@ -330,7 +330,7 @@ def test_array_api_input_with_groups_gives_the_numpy_sets():
 def test_grouped_sets_equal_each_groups_own_threshold_sets(cls, score):
     """The table path (LAC) and the group-by-group path (other scores) give, row by row, the
     sets of the row's group's thresholds."""
-    from hcp._label_scores import check_score, set_builder
+    from hcp.score_objects import label_score
 
     rng = np.random.default_rng(31)
     P, y, g = _group_shifted_data(rng, 3000)
@@ -338,8 +338,8 @@ def test_grouped_sets_equal_each_groups_own_threshold_sets(cls, score):
     P /= P.sum(axis=1, keepdims=True)
     model = cls(alpha=0.15, score=score).fit(P, y, groups=g)
     sets = model.predict_set(P, groups=g)
-    params = check_score(score, None)
+    rule_of = label_score(score).set_rule
     for j, value in enumerate(model.group_values_):
         rows = g == value
-        own = set_builder(score, params, model.group_thresholds_[..., j], P.dtype)(P[rows])
+        own = rule_of(model.group_thresholds_[..., j], P.dtype)(P[rows])
         np.testing.assert_array_equal(sets[rows], own)

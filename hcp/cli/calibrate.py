@@ -293,7 +293,9 @@ def _risk_loss(args: argparse.Namespace, names: list[str], n_classes: int, empty
     subject = text[: -len("-miss")]
     if subject == "occupied":
         rare = None
-        if score == "lac":
+        from hcp.score_objects import geometric_score
+
+        if geometric_score(score).per_class:
             if args.rare_classes is None:
                 raise CommandError("--rare-classes: the lac gate of occupied-miss needs them")
             rare = parse_classes(args.rare_classes, names, "--rare-classes")

@@ -37,13 +37,14 @@ from hcp._validation import check_class_index, check_class_set, check_probabilit
 from hcp.occ.grid import grid_to_rows
 from hcp.occ.ranges import check_ranges, range_mask
 from hcp.risk import LossCurves, check_thresholds
-from hcp.scores import DEFAULT_EPSILON, background_mask, kl_scores, lac_scores, occupied_scores
+from hcp.score_objects import GeometricScore
+from hcp.score_objects import geometric_score as gate_score
+from hcp.scores import DEFAULT_EPSILON, background_mask, lac_scores
 
 __all__ = ["GateMiss", "MissShare", "OccupiedMiss", "SemanticMiss", "ScanLoss", "check_loss",
            "fit_risk_stream", "hcp_gate_curves", "loss_curves_from_scans", "scan_loss",
            "scan_loss_curves"]
 
-_GATE_SCORES = ("kl", "lac", "occupied")
 
 
 class MissShare:
@@ -105,13 +106,6 @@ class MissShare:
         return self.scores(rows.rows, rows.labels.astype(np.int64))
 
 
-def _check_score(geometric_score: Any) -> str:
-    if not isinstance(geometric_score, str) or geometric_score not in _GATE_SCORES:
-        raise ValueError(f"geometric_score: unknown score {geometric_score!r}; choose one of "
-                         f"{list(_GATE_SCORES)}")
-    return geometric_score
-
-
 class GateMiss(MissShare):
     """Share of a scan's class-``y`` voxels that the geometric gate ``s_geo <= λ`` misses.
 
@@ -124,7 +118,7 @@ class GateMiss(MissShare):
     ----------
     target_class : int
         The class ``y`` (e.g. person).
-    geometric_score : {"kl", "lac", "occupied"}
+    geometric_score : {"kl", "lac", "occupied"} or hcp.score_objects.GeometricScore
     empty_class : int or collection of int
         Background class(es).
     epsilon : float
@@ -143,10 +137,12 @@ class GateMiss(MissShare):
     [0.3, 0.7]
     """
 
-    def __init__(self, target_class: int, geometric_score: str = "kl", empty_class: Any = 0,
-                 epsilon: float = DEFAULT_EPSILON, within: Any = None, voxel_size: float = 0.2):
+    def __init__(self, target_class: int, geometric_score: str | GeometricScore = "kl",
+                 empty_class: Any = 0, epsilon: float = DEFAULT_EPSILON, within: Any = None,
+                 voxel_size: float = 0.2):
         self.target_class = target_class
-        self.geometric_score = _check_score(geometric_score)
+        self.geometric_score = geometric_score
+        self.gate = gate_score(geometric_score)
         self.empty_class = empty_class
         self.epsilon = epsilon
         self._check_within(within, voxel_size)
@@ -158,11 +154,8 @@ class GateMiss(MissShare):
         return labels == y
 
     def scores(self, rows, labels):
-        if self.geometric_score == "lac":
-            return lac_scores(rows, labels)
-        if self.geometric_score == "kl":
-            return kl_scores(rows, self.empty_class, self.epsilon)
-        return occupied_scores(rows, self.empty_class)
+        return self.gate.scores(rows, labels, empty_class=self.empty_class,
+                                epsilon=self.epsilon)
 
     def __repr__(self) -> str:
         band = "" if self.within is None else f", within={self.within}"
@@ -172,9 +165,10 @@ class GateMiss(MissShare):
 class OccupiedMiss(MissShare):
     """Share of a scan's occupied (non-background) voxels that the geometric gate misses.
 
-    ``"kl"`` and ``"occupied"`` gates score a voxel without its label; the ``"lac"`` gate of
-    HCP flags a voxel when some rare class passes, so with one threshold for all of
-    ``rare_classes`` its score is ``1 - max_{r in rare} p_r``.
+    ``"kl"`` and ``"occupied"`` gates score a voxel without its label; a per-class gate (the
+    ``"lac"`` gate of HCP) flags a voxel when some rare class passes, so with one threshold for
+    all of ``rare_classes`` its score is the smallest over the rare classes (``"lac"``:
+    ``1 - max_{r in rare} p_r``).
 
     Examples
     --------
@@ -185,12 +179,14 @@ class OccupiedMiss(MissShare):
     [0.2, 0.5]
     """
 
-    def __init__(self, geometric_score: str = "kl", empty_class: Any = 0,
+    def __init__(self, geometric_score: str | GeometricScore = "kl", empty_class: Any = 0,
                  epsilon: float = DEFAULT_EPSILON, rare_classes: Any = None,
                  within: Any = None, voxel_size: float = 0.2):
-        self.geometric_score = _check_score(geometric_score)
-        if self.geometric_score == "lac" and rare_classes is None:
-            raise ValueError("rare_classes: the 'lac' gate needs the rare classes it flags")
+        self.geometric_score = geometric_score
+        self.gate = gate_score(geometric_score)
+        if self.gate.per_class and rare_classes is None:
+            raise ValueError(f"rare_classes: the {self.gate.name or self.gate!r} gate needs the "
+                             "rare classes it flags")
         self.empty_class = empty_class
         self.epsilon = epsilon
         self.rare_classes = rare_classes
@@ -201,12 +197,15 @@ class OccupiedMiss(MissShare):
         return ~np.isin(labels, background)
 
     def scores(self, rows, labels):
-        if self.geometric_score == "lac":
-            rare = check_class_set(self.rare_classes, rows.shape[1], "rare_classes")
-            return 1.0 - rows[:, rare].astype(np.float64).max(axis=1)
-        if self.geometric_score == "kl":
-            return kl_scores(rows, self.empty_class, self.epsilon)
-        return occupied_scores(rows, self.empty_class)
+        options = {"empty_class": self.empty_class, "epsilon": self.epsilon}
+        if not self.gate.per_class:
+            return self.gate.scores(rows, **options)
+        rare = check_class_set(self.rare_classes, rows.shape[1], "rare_classes")
+        best = np.full(rows.shape[0], np.inf)
+        for r in rare.tolist():  # a few rare classes, vectorized over rows
+            np.minimum(best, self.gate.scores(rows, np.full(rows.shape[0], r), **options),
+                       out=best)
+        return best
 
 
 class SemanticMiss(MissShare):
