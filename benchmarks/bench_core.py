@@ -216,7 +216,6 @@ def measure_volume(devices: list[str], repeats: int, shape=(20, 256, 256, 32),
     element.
     """
     import hcp
-    from hcp import _array_api
 
     k = shape[0]
     n_voxels = int(np.prod(shape[1:]))
@@ -259,7 +258,7 @@ def measure_volume(devices: list[str], repeats: int, shape=(20, 256, 256, 32),
             # (key, torch threads, whether a CPU tensor may take the numpy path)
             settings = [(f"{name}_torch_{device}", default_threads, True)]
             if device == "cpu":
-                # CPU tensors take the numpy path (hcp._array_api.CPU_TENSORS_ON_HOST); the
+                # CPU tensors take the numpy path (hcp.config, cpu_tensors="numpy"); the
                 # device code, which a GPU runs, is timed on them too. torch's OpenMP threads
                 # stall when the cores are shared: the 1-thread row shows what the device code
                 # costs without that (the library never changes the thread setting).
@@ -268,12 +267,11 @@ def measure_volume(devices: list[str], repeats: int, shape=(20, 256, 256, 32),
                     settings.append((f"{name}_torch_{device}_device_1thread", 1, False))
             for key, threads, on_host in settings:
                 torch.set_num_threads(threads)
-                _array_api.CPU_TENSORS_ON_HOST = on_host
                 try:
-                    seconds, sets, _ = median_time(run, repeats)
+                    with hcp.config_context(cpu_tensors="numpy" if on_host else "torch"):
+                        seconds, sets, _ = median_time(run, repeats)
                 finally:
                     torch.set_num_threads(default_threads)
-                    _array_api.CPU_TENSORS_ON_HOST = True
                 out["seconds"][key] = seconds
                 out["identical_sets"][key] = bool(np.array_equal(sets.cpu().numpy(), expected))
             out["torch_threads"] = default_threads

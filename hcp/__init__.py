@@ -47,13 +47,28 @@ _LAZY: dict[str, tuple[str, str | None]] = {
     "tree": ("hcp.tree", None),
     "ConformalRiskControl": ("hcp.risk", "ConformalRiskControl"),
     "risk": ("hcp.risk", None),
+    "config_context": ("hcp.config", "config_context"),
+    "get_config": ("hcp.config", "get_config"),
+    "set_config": ("hcp.config", "set_config"),
+    "score_objects": ("hcp.score_objects", None),
 }
 
 __all__ = list(_LAZY)
 
 if TYPE_CHECKING:  # what type checkers and IDEs see; at run time __getattr__ imports these
-    from hcp import alpha, metrics, persistence, risk, scores, streaming, tradeoff, tree
+    from hcp import (
+        alpha,
+        metrics,
+        persistence,
+        risk,
+        score_objects,
+        scores,
+        streaming,
+        tradeoff,
+        tree,
+    )
     from hcp.class_conditional import ClassConditionalConformalClassifier
+    from hcp.config import config_context, get_config, set_config
     from hcp.hierarchical import HierarchicalConformalClassifier
     from hcp.persistence import load_json
     from hcp.quantile import class_conditional_quantiles, conformal_quantile, conformal_rank

@@ -24,9 +24,10 @@ Exactness. The numpy path defines every decision; the device path reproduces it 
 The fitted state (thresholds, counts) stays numpy float64 on the host, so a model fitted on a
 GPU saves to the same JSON and predicts the same sets on numpy input.
 
-CPU tensors. A torch tensor of float16/32/64 on the CPU is read as a numpy array sharing its
-memory and takes the numpy path; results come back as tensors (see
-:data:`CPU_TENSORS_ON_HOST`).
+CPU tensors. By default a torch tensor of float16/32/64 on the CPU is read as a numpy array
+sharing its memory and takes the numpy path; results come back as tensors. The setting
+``hcp.config_context(cpu_tensors="torch")`` sends CPU tensors through the device code instead
+(:mod:`hcp.config`).
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+
+from hcp.config import get_config
 
 __all__ = [
     "foreign_namespace",
@@ -110,22 +113,13 @@ def foreign_namespace(*arrays: Any) -> Any:
     return None
 
 
-#: CPU torch tensors of float16/32/64 take the numpy path, through a view of their memory,
-#: and results come back as tensors sharing numpy's memory. On a CPU the numpy path is the
-#: faster one and does not depend on torch's intra-op threads, whose per-operation barriers
-#: stall when another process holds a core (``benchmarks/bench_core.py --device cpu``: HCP
-#: ``predict_set`` on a 2M-voxel volume took 6.2 s at torch's default 2 threads beside a
-#: busy process, 0.36 s at 1 thread, 0.08 s through numpy). Tests set it to False to run the
-#: device code on CPU tensors.
-CPU_TENSORS_ON_HOST = True
-
 _HOST_TORCH_DTYPES = ("torch.float16", "torch.float32", "torch.float64")
 
 
 def host_view(array: Any) -> np.ndarray | None:
     """A CPU torch tensor of a numpy float dtype as a numpy array sharing its memory, else
-    None (see :data:`CPU_TENSORS_ON_HOST`)."""
-    if not CPU_TENSORS_ON_HOST:
+    None (also None under ``hcp.config_context(cpu_tensors="torch")``, see :mod:`hcp.config`)."""
+    if get_config()["cpu_tensors"] != "numpy":
         return None
     import array_api_compat
 

@@ -60,8 +60,9 @@ class SplitConformalClassifier(LabelScoreClassifier):
         Conformity score: a name (see :mod:`hcp.scores`) or a score object
         (:mod:`hcp.score_objects`, e.g. ``APS(randomized=True)``, or a custom subclass).
     score_params : dict or None
-        Extra arguments of a named score (``None`` with a score object): ``randomized``/``random_state`` (aps, raps), ``penalty``/``k_reg``
-        (raps). ``random_state`` is None or a non-negative int: the randomized scores' uniforms
+        Extra arguments of a named score (``None`` with a score object):
+        ``randomized``/``random_state`` (aps, raps), ``penalty``/``k_reg`` (raps).
+        ``random_state`` is None or a non-negative int: the randomized scores' uniforms
         are a function of the row and this key (:func:`hcp.scores.score_uniforms`), so a fixed
         seed reproduces the sets in every batch and stream and keeps the coverage guarantee.
 

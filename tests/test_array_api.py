@@ -17,12 +17,11 @@ RARE = [4, 5]
 
 
 @pytest.fixture(autouse=True)
-def device_code_on_cpu_tensors(monkeypatch):
+def device_code_on_cpu_tensors():
     """These tests run the device code on CPU tensors (by default those take the numpy path,
-    see hcp._array_api.CPU_TENSORS_ON_HOST; the tests of that route say so)."""
-    from hcp import _array_api
-
-    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", False)
+    see hcp.config; the tests of that route say so)."""
+    with hcp.config_context(cpu_tensors="torch"):
+        yield
 
 
 def _data(n: int, seed: int, dtype=np.float32):
@@ -314,10 +313,9 @@ def test_score_functions_follow_the_input_namespace(namespace):
 @pytest.mark.parametrize("name", sorted(ESTIMATORS))
 @pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
 def test_cpu_tensors_take_the_numpy_path_and_give_tensors(name, dtype, monkeypatch):
-    from hcp import _array_api
     from hcp._base import ConformalClassifierMixin
 
-    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", True)
+    hcp.set_config(cpu_tensors="numpy")  # inside the fixture's context, which restores it
 
     def refuse(*args, **kwargs):
         raise AssertionError("a CPU tensor went through the device code")
@@ -347,10 +345,8 @@ def test_cpu_tensors_take_the_numpy_path_and_give_tensors(name, dtype, monkeypat
     np.testing.assert_array_equal(model.predict_set(wide).numpy(), sets.numpy())
 
 
-def test_cpu_tensors_on_the_numpy_path_are_refused_like_numpy(monkeypatch):
-    from hcp import _array_api
-
-    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", True)
+def test_cpu_tensors_on_the_numpy_path_are_refused_like_numpy():
+    hcp.set_config(cpu_tensors="numpy")  # inside the fixture's context, which restores it
     p, y = _data(500, seed=22)
     model = hcp.ClassConditionalConformalClassifier(alpha=0.1).fit(p, y)
     bad = p.copy()
@@ -398,10 +394,8 @@ class _TensorEstimator:
 
 
 @pytest.mark.parametrize("on_host", [True, False])
-def test_an_estimator_returning_cpu_tensors_with_string_classes_predicts(on_host, monkeypatch):
-    from hcp import _array_api
-
-    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", on_host)
+def test_an_estimator_returning_cpu_tensors_with_string_classes_predicts(on_host):
+    hcp.set_config(cpu_tensors="numpy" if on_host else "torch")  # the fixture restores it
     P, y = _data(120, 3)
     estimator = _TensorEstimator(P)
     index = np.arange(120)[:, None]
