@@ -249,14 +249,13 @@ def device_labels(labels: Any, n_classes: int, n_rows: int, xp: Any, device: Any
 
 
 # -- exact order statistics on the device -------------------------------------------------
-def group_counts_on_device(groups: Any, n_rows: int, n_groups: int, xp: Any) -> np.ndarray:
-    """Rows per group (negative groups ignored; ``None``: all rows in group 0), on the host."""
+def sorted_group_counts(groups: Any, n_groups: int) -> np.ndarray:
+    """Rows per group of an Array API array of groups (negative groups not counted), counted
+    where it lives by one sort and two searches; the counts come back as numpy int64."""
     counts = np.zeros(n_groups, dtype=np.int64)
-    if groups is None:
-        counts[0] = n_rows
-        return counts
     if groups.shape[0] == 0:
         return counts
+    xp = foreign_namespace(groups)
     ids = xp.arange(n_groups, dtype=groups.dtype, device=device_of(groups))
     sorted_groups = xp.sort(groups)
     right = xp.searchsorted(sorted_groups, ids, side="right")
@@ -264,12 +263,12 @@ def group_counts_on_device(groups: Any, n_rows: int, n_groups: int, xp: Any) -> 
     return to_numpy(right - left).astype(np.int64)
 
 
-def kth_smallest_by_group_on_device(scores: Any, groups: Any, ranks: np.ndarray,
-                                    n_groups: int, counts: np.ndarray, xp: Any) -> np.ndarray:
-    """:func:`hcp.quantile.kth_smallest_by_group` for device scores: the same float64 values.
-
-    One stable sort by score, one stable sort by group, one gather of the wanted positions.
-    """
+def sorted_kth_smallest_by_group(scores: Any, groups: Any, ranks: np.ndarray, n_groups: int,
+                                 counts: np.ndarray) -> np.ndarray:
+    """:func:`hcp.quantile.kth_smallest_by_group` of an Array API array of scores, where it
+    lives: the same float64 values, by one stable sort by score, one stable sort by group and
+    one gather of the wanted positions."""
+    xp = foreign_namespace(scores)
     ranks = np.asarray(ranks, dtype=np.int64)
     result = np.full(n_groups, np.nan)
     if n_groups == 0:

@@ -42,7 +42,7 @@ from hcp._validation import (
     map_labels,
     validated_blocks,
 )
-from hcp.calibration import run_stages, run_stages_on_device
+from hcp.calibration import run_stages
 from hcp.quantile import coverage_lower_bounds
 
 
@@ -151,22 +151,32 @@ class ConformalClassifierMixin(BaseEstimator):
         if groups is not None:
             return self._fit_groups(X, y, groups)
         raw, name = self._raw_probabilities(X)
-        xp = foreign_namespace(raw)
-        if xp is not None:
-            host = host_view(raw)
-            if host is None:
-                self._fit_on_device(raw, y, name, xp)
-                self._clear_groups()
-                return self
-            raw, y = host, as_host(y)
-        probabilities = as_probability_array(raw, name)
-        labels = self._label_indices(y, probabilities.shape[1], probabilities.shape[0])
-        check_calibration_rows(labels.shape[0], name)
-        self._start_fit(probabilities.shape[1])
-        self.n_calibration_ = int(labels.shape[0])
-        run_stages(self._stages(probabilities.shape[1]), probabilities, labels, name)
+        probabilities, labels = self._calibration_rows(raw, y, name)
+        n_rows, n_classes = (int(n) for n in probabilities.shape)
+        check_calibration_rows(n_rows, name)
+        self._start_fit(n_classes)
+        self.n_calibration_ = n_rows
+        run_stages(self._stages(n_classes), probabilities, labels, name)
         self._clear_groups()
         return self
+
+    def _calibration_rows(self, raw: Any, y: Any, name: str) -> tuple[Any, Any]:
+        """The probabilities (values checked later, block by block) and label indices of
+        ``fit``: numpy arrays, or for an Array API array (not read through numpy, see
+        :mod:`hcp.config`) arrays of its namespace on its device, checked there."""
+        xp = foreign_namespace(raw)
+        host = None if xp is None else host_view(raw)
+        if xp is None or host is not None:
+            probabilities = as_probability_array(raw if host is None else host, name)
+            n_rows, n_classes = probabilities.shape
+            return probabilities, self._label_indices(as_host(y), n_classes, n_rows)
+        probabilities = device_probabilities(raw, xp, name)
+        n_rows, n_classes = probabilities.shape
+        device = device_of(probabilities)
+        if self.estimator is None:
+            return probabilities, device_labels(y, n_classes, n_rows, xp, device)
+        labels = self._label_indices(as_host(y), n_classes, n_rows)
+        return probabilities, from_numpy(labels, xp, device)
 
     # -- groups (Mondrian), see hcp._groups ------------------------------------------------
     _supports_groups: bool = False
@@ -374,21 +384,6 @@ class ConformalClassifierMixin(BaseEstimator):
                 f"{self.n_classes_}"
             )
         return device_probabilities(raw, xp, name, check_values=False)
-
-    def _fit_on_device(self, raw: Any, y: Any, name: str, xp: Any) -> ConformalClassifierMixin:
-        probabilities = device_probabilities(raw, xp, name)
-        n_rows, n_classes = probabilities.shape
-        device = device_of(probabilities)
-        if self.estimator is None:
-            labels = device_labels(y, n_classes, n_rows, xp, device)
-        else:
-            host_y = as_host(y)
-            labels = from_numpy(self._label_indices(host_y, n_classes, n_rows), xp, device)
-        check_calibration_rows(n_rows, name)
-        self._start_fit(n_classes)
-        self.n_calibration_ = int(n_rows)
-        run_stages_on_device(self._stages(n_classes), probabilities, labels, xp)
-        return self
 
     def _device_builder(self, builder_name: str, np_dtype: np.dtype, xp: Any, device: Any):
         """Block function on device arrays: the estimator's own device version of

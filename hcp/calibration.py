@@ -26,13 +26,14 @@ from typing import Any
 
 import numpy as np
 
+from hcp._array_api import foreign_namespace, sorted_group_counts, to_numpy
 from hcp._plane_rows import PlaneRows
 from hcp._validation import validated_blocks
 from hcp.quantile import kth_smallest_by_group
 from hcp.scores import lac_scores
 
-__all__ = ["CalibrationStage", "check_streaming_model", "float16_codes", "lac_code_scores",
-           "run_stages", "run_stages_on_device"]
+__all__ = ["CalibrationStage", "check_streaming_model", "float16_codes", "group_counts",
+           "lac_code_scores", "run_stages"]
 
 #: Number of float16 bit patterns (codes of :meth:`CalibrationStage.code_rows`).
 N_CODES = 1 << 16
@@ -62,6 +63,10 @@ class CalibrationStage(ABC):
     codes_plane_rows: bool = False
     #: The same for :meth:`score_rows` (stages that score a few rows of each chunk).
     scores_plane_rows: bool = False
+    #: :meth:`score_rows` takes the rows in any Array API namespace (a torch tensor on its
+    #: device) and scores them there with the numpy path's values bit for bit. A stage without
+    #: it is given host copies of a device array's rows (:func:`stage_rows`).
+    any_namespace: bool = False
 
     @abstractmethod
     def score_rows(
@@ -92,24 +97,23 @@ class CalibrationStage(ABC):
     ) -> None:
         """Store the fitted attributes from the selected thresholds."""
 
-    def score_rows_on_device(self, probabilities: Any, labels: Any, xp: Any):
-        """:meth:`score_rows` for an Array API array on its device.
 
-        Scores and groups may come back as device arrays (ranked there) or numpy arrays; the
-        tally always as numpy. This default scores on the host, which is exact for every
-        stage; stages whose scores are exact on any device override it.
-        """
-        from hcp._array_api import to_numpy
+def group_counts(groups: Any, n_rows: int, n_groups: int) -> np.ndarray:
+    """Rows per group, on the host (a ``None`` groups array means every row is in group 0;
+    negative groups are not counted). ``groups`` may be an array of any Array API namespace,
+    counted where it lives.
 
-        return self.score_rows(to_numpy(probabilities), to_numpy(labels))
-
-
-def group_counts(groups: np.ndarray | None, n_rows: int, n_groups: int) -> np.ndarray:
-    """Rows per group (a ``None`` groups array means every row is in group 0)."""
+    Examples
+    --------
+    >>> group_counts(np.array([0, 2, 2, -1]), 4, 3).tolist()
+    [1, 0, 2]
+    """
     if groups is None:
         counts = np.zeros(n_groups, dtype=np.int64)
         counts[0] = n_rows
         return counts
+    if foreign_namespace(groups) is not None:
+        return sorted_group_counts(groups, n_groups)
     used = groups[groups >= 0] if (groups < 0).any() else groups
     return np.bincount(used, minlength=n_groups)[:n_groups].astype(np.int64)
 
@@ -150,6 +154,8 @@ def lac_code_scores() -> np.ndarray:
 
 
 def _concatenate(parts: list, tally_size: int):
+    if len(parts) == 1 and foreign_namespace(parts[0][0]) is not None:  # one device block
+        return parts[0]
     if not parts:
         return np.empty(0), None, (np.zeros(tally_size, dtype=np.int64) if tally_size else None)
     scores = np.concatenate([part[0] for part in parts])
@@ -170,57 +176,50 @@ def _concatenate(parts: list, tally_size: int):
 LATER_BLOCK_ROWS = 1 << 17
 
 
-def run_stages(stages, probabilities: np.ndarray, labels: np.ndarray, name: str = "X") -> None:
+def stage_rows(stage: CalibrationStage, probabilities: Any, labels: Any):
+    """``stage.score_rows`` of rows in any namespace: as they are for a stage that scores any
+    namespace, else on host copies (the one place a device array is re-scored by the numpy
+    code: exact for every stage)."""
+    if stage.any_namespace or foreign_namespace(probabilities) is None:
+        return stage.score_rows(probabilities, labels)
+    return stage.score_rows(to_numpy(probabilities), to_numpy(labels))
+
+
+def run_stages(stages, probabilities: Any, labels: Any, name: str = "X") -> None:
     """Run an estimator's calibration stages on rows held in memory.
 
-    Rows are scored in cache-sized blocks; during the first stage each block's values are
-    validated just before it is scored, so checking costs no extra pass over memory.
+    numpy rows are scored in cache-sized blocks; during the first stage each block's values
+    are validated just before it is scored, so checking costs no extra pass over memory. An
+    Array API array (validated where it lives, with its labels in its namespace) is one block:
+    the stages score it on its device where they can (:func:`stage_rows`), and scores on the
+    device are selected there with exact order statistics
+    (:func:`hcp.quantile.kth_smallest_by_group`). Either way the thresholds are the numpy
+    path's float64 values.
     """
+    device = foreign_namespace(probabilities) is not None
     for index, stage in enumerate(stages):
-        blocks = (
-            validated_blocks(probabilities, name)
-            if index == 0
-            else validated_blocks(probabilities, name, block_rows=LATER_BLOCK_ROWS, check=False)
-        )
+        if device:
+            blocks: Any = [(slice(None), probabilities)]
+        elif index == 0:
+            blocks = validated_blocks(probabilities, name)
+        else:
+            blocks = validated_blocks(probabilities, name, block_rows=LATER_BLOCK_ROWS,
+                                      check=False)
         parts, counts = [], np.zeros(stage.n_groups, dtype=np.int64)
         for rows, block in blocks:
-            scores, groups, tally = stage.score_rows(block, labels[rows])
+            scores, groups, tally = stage_rows(stage, block, labels[rows])
+            if tally is not None:
+                tally = np.asarray(tally, dtype=np.int64)
             # Counted per block while its groups are in cache, not in a pass of their own.
             counts += group_counts(groups, scores.shape[0], stage.n_groups)
             parts.append((scores, None, tally) if stage.groups_are_labels else
                          (scores, groups, tally))
         scores, groups, tally = _concatenate(parts, stage.tally_size)
         if stage.groups_are_labels:
-            groups = labels
+            groups = labels if foreign_namespace(scores) is not None or not device else (
+                to_numpy(labels))
         ranks = stage.ranks(counts, tally)
         thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups, counts)
-        stage.finish(thresholds, counts, tally)
-
-
-def run_stages_on_device(stages, probabilities: Any, labels: Any, xp: Any) -> None:
-    """:func:`run_stages` for an Array API array (validated, on its device).
-
-    Each stage scores the rows with :meth:`CalibrationStage.score_rows_on_device`; scores that
-    come back on the device are ranked there with exact order statistics, scores computed on
-    the host (a stage's fallback) are ranked by the numpy code. Either way the thresholds are
-    the numpy path's float64 values.
-    """
-    from hcp._array_api import group_counts_on_device, kth_smallest_by_group_on_device
-
-    for stage in stages:
-        scores, groups, tally = stage.score_rows_on_device(probabilities, labels, xp)
-        if tally is not None:
-            tally = np.asarray(tally, dtype=np.int64)
-        if isinstance(scores, np.ndarray):
-            counts = group_counts(groups, scores.shape[0], stage.n_groups)
-            ranks = stage.ranks(counts, tally)
-            thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups, counts)
-        else:
-            counts = group_counts_on_device(groups, scores.shape[0], stage.n_groups, xp)
-            ranks = stage.ranks(counts, tally)
-            thresholds = kth_smallest_by_group_on_device(
-                scores, groups, ranks, stage.n_groups, counts, xp
-            )
         stage.finish(thresholds, counts, tally)
 
 

@@ -28,6 +28,7 @@ class _PerClassStage(CalibrationStage):
 
     def __init__(self, model, score: LabelScore, alphas: np.ndarray):
         self.model, self.score, self.alphas = model, score, alphas
+        self.any_namespace = score.any_namespace
         self.n_groups = alphas.shape[0]
 
     def score_rows(self, probabilities, labels):
@@ -36,12 +37,6 @@ class _PerClassStage(CalibrationStage):
     def code_rows(self, probabilities, labels):
         codes = self.score.float16_codes(probabilities, labels)
         return None if codes is None else (codes, labels, None)
-
-    def score_rows_on_device(self, probabilities, labels, xp):
-        scores = self.score.device_true_label_scores(probabilities, labels, xp)
-        if scores is None:
-            return super().score_rows_on_device(probabilities, labels, xp)
-        return scores, labels, None
 
     def ranks(self, counts, tally):
         return conformal_ranks(counts, self.alphas)

@@ -20,16 +20,11 @@ from typing import Any
 import numpy as np
 
 from hcp._array_api import (
-    device_of,
     foreign_namespace,
     from_numpy,
-    group_counts_on_device,
     host_fallback,
-    numpy_dtype,
     scatter_rows,
     screened_at_most,
-    take_labels,
-    to_numpy,
 )
 from hcp._base import ConformalClassifierMixin
 from hcp._sets import FloorComparison, RowFill, lac_floors
@@ -256,15 +251,6 @@ class _GeometricStage(CalibrationStage):
         rows = self._rows(labels)
         return float16_codes(probabilities[rows], labels[rows]), self.position[labels[rows]], None
 
-    def score_rows_on_device(self, probabilities, labels, xp):
-        # Only the rare classes' rows (a few per 10^4 voxels) are scored, on the host: the
-        # geometric scores of the thresholds are then the numpy path's to the last bit.
-        position = from_numpy(self.position, xp, device_of(labels))
-        rows = xp.nonzero(xp.take(position, labels) >= 0)[0]
-        return self.score_rows(
-            to_numpy(xp.take(probabilities, rows, axis=0)), to_numpy(xp.take(labels, rows))
-        )
-
     def ranks(self, counts, tally):
         missing = self.model.rare_classes_[counts == 0]
         if missing.size:
@@ -338,28 +324,6 @@ class _SemanticStage(CalibrationStage):
         codes, groups = self._with_fallback_rows(float16_codes(block, row_labels), row_labels,
                                                  occupied)
         return codes, groups, misses
-
-    def score_rows_on_device(self, probabilities, labels, xp):
-        model = self.model
-        if model.gated_nodes_.size:  # a tree's node gates are scored on the host
-            return CalibrationStage.score_rows_on_device(self, probabilities, labels, xp)
-        device = device_of(probabilities)
-        background = from_numpy(model.background_, xp, device)
-        rows = xp.nonzero(~xp.take(background, labels))[0]
-        block = xp.take(probabilities, rows, axis=0)
-        row_labels = xp.take(labels, rows)
-        dtype = numpy_dtype(xp, probabilities.dtype)
-        occupied = model._occupied_builder_on_device(dtype, xp, device)(block)
-        misses = group_counts_on_device(
-            row_labels[~occupied], int(rows.shape[0]), model.n_classes_, xp
-        )
-        if self.with_fallback:
-            scores = 1.0 - xp.astype(take_labels(block, row_labels, xp), xp.float64)
-            return (xp.concat([scores[occupied], scores]),
-                    xp.concat([row_labels[occupied], row_labels + model.n_classes_]), misses)
-        hit_labels = row_labels[occupied]
-        scores = 1.0 - xp.astype(take_labels(block[occupied], hit_labels, xp), xp.float64)
-        return scores, hit_labels, misses
 
     def ranks(self, counts, tally):
         model = self.model
@@ -495,24 +459,6 @@ class _SizeStage(CalibrationStage):
                 path = self.model._path_passes(np.asarray(probabilities[kept]))
                 inside = inside & path[:, self.classes]
             tally[self.classes] = count(inside)
-        return np.empty(0), None, tally
-
-    def score_rows_on_device(self, probabilities, labels, xp):
-        model = self.model
-        if model.gated_nodes_.size:  # a tree's node gates are scored on the host
-            return CalibrationStage.score_rows_on_device(self, probabilities, labels, xp)
-        k = model.n_classes_
-        device = device_of(probabilities)
-        dtype = numpy_dtype(xp, probabilities.dtype)
-        gated_floors, cccp_floors = (from_numpy(f, xp, device)[None, :]
-                                     for f in self._floors(dtype))
-        occupied = model._occupied_builder_on_device(dtype, xp, device)(probabilities)
-        columns = xp.take(probabilities, from_numpy(self.classes, xp, device), axis=1)
-        inside = (columns >= gated_floors) & occupied[:, None]
-        tally = np.zeros(2 * k, dtype=np.int64)
-        tally[self.classes] = to_numpy(xp.sum(xp.astype(inside, xp.int64), axis=0))
-        tally[k + self.classes] = to_numpy(
-            xp.sum(xp.astype(columns >= cccp_floors, xp.int64), axis=0))
         return np.empty(0), None, tally
 
     def ranks(self, counts, tally):

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from hcp._array_api import foreign_namespace, sorted_group_counts, sorted_kth_smallest_by_group
 from hcp._validation import check_alpha
 
 __all__ = [
@@ -199,7 +200,16 @@ def kth_smallest_by_group(
     >>> kth_smallest_by_group(np.array([.5, .1, .4, .2]), np.array([0, 1, 0, 1]),
     ...                       np.array([2, 3]), 2).tolist()
     [0.5, inf]
+
+    Scores (and groups) of another Array API namespace — a torch tensor on its device — are
+    selected where they live, with the same float64 values.
     """
+    if foreign_namespace(scores) is not None:
+        if counts is None:
+            counts = (np.array([scores.shape[0]] + [0] * (n_groups - 1), dtype=np.int64)
+                      if groups is None else sorted_group_counts(groups, n_groups))
+        return sorted_kth_smallest_by_group(scores, groups, ranks, n_groups,
+                                            np.asarray(counts, dtype=np.int64))
     ranks = np.asarray(ranks, dtype=np.int64)
     result = np.full(n_groups, np.nan)
     if n_groups == 0:

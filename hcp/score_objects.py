@@ -44,7 +44,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from hcp._array_api import take_labels
 from hcp._sets import FloorComparison, lac_floors
 from hcp._validation import check_score_params
 from hcp.calibration import float16_codes
@@ -88,6 +87,10 @@ class LabelScore:
 
     name: ClassVar[str | None] = None
     accepted_params: ClassVar[frozenset[str]] = frozenset()
+    #: Its methods take arrays of any Array API namespace (a torch tensor on its device) and
+    #: give that namespace's arrays with the numpy values (the built-in scores do); a score
+    #: without it is given host copies.
+    any_namespace: ClassVar[bool] = False
     #: The checked constructor arguments (a subclass that defines its own ``__init__`` without
     #: calling this one has none).
     params: dict[str, Any] = {}  # noqa: RUF012 (replaced, never mutated)
@@ -116,11 +119,6 @@ class LabelScore:
     def float16_codes(self, probabilities: Any, labels: Any) -> np.ndarray | None:
         """uint16 codes of the true-label scores of float16 rows (indices into
         :func:`hcp.calibration.lac_code_scores`), or ``None``: this score has none."""
-        return None
-
-    def device_true_label_scores(self, probabilities: Any, labels: Any, xp: Any) -> Any:
-        """The true-label scores of an Array API array computed where it lives, for a score
-        that is exact on any device (LAC: one subtraction); ``None``: score on the host."""
         return None
 
     def floors(self, thresholds: Any, dtype: Any) -> np.ndarray | None:
@@ -156,6 +154,7 @@ class LAC(LabelScore):
     """
 
     name = "lac"
+    any_namespace = True
 
     def all_label_scores(self, probabilities):
         return lac_scores(probabilities)
@@ -178,14 +177,12 @@ class LAC(LabelScore):
             return None
         return float16_codes(probabilities, labels)
 
-    def device_true_label_scores(self, probabilities, labels, xp):
-        return 1.0 - xp.astype(take_labels(probabilities, labels, xp), xp.float64)
-
 
 class APS(LabelScore):
     """APS score (:func:`hcp.scores.aps_scores`); ``randomized``, ``random_state``."""
 
     name = "aps"
+    any_namespace = True
     accepted_params = frozenset({"randomized", "random_state"})
 
     def all_label_scores(self, probabilities):
@@ -200,6 +197,7 @@ class RAPS(LabelScore):
     ``penalty``, ``k_reg``."""
 
     name = "raps"
+    any_namespace = True
     accepted_params = frozenset({"randomized", "random_state", "penalty", "k_reg"})
 
     def all_label_scores(self, probabilities):
@@ -213,6 +211,7 @@ class TopK(LabelScore):
     """Top-k score: the 1-based rank of the label (:func:`hcp.scores.topk_scores`)."""
 
     name = "topk"
+    any_namespace = True
 
     def all_label_scores(self, probabilities):
         return topk_scores(probabilities)

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from hcp._array_api import foreign_namespace, on_host
+from hcp._array_api import foreign_namespace, on_host, take_labels
 from hcp._validation import check_class_set, check_integer, check_real
 
 __all__ = [
@@ -92,11 +92,13 @@ def lac_scores(probabilities: Any, labels: Any = None) -> np.ndarray:
     >>> lac_scores([[0.7, 0.3]], [1]).tolist()
     [0.7]
     """
-    if foreign_namespace(probabilities) is not None:
-        xp = foreign_namespace(probabilities)
+    xp = foreign_namespace(probabilities)
+    if xp is not None:  # one correctly rounded subtraction: exact on any IEEE device
         if labels is None:
-            return 1.0 - xp.astype(probabilities, xp.float64)  # exact on any IEEE device
-        return on_host(lac_scores, probabilities, labels)
+            return 1.0 - xp.astype(probabilities, xp.float64)
+        if foreign_namespace(labels) is None:
+            return on_host(lac_scores, probabilities, labels)
+        return 1.0 - xp.astype(take_labels(probabilities, labels, xp), xp.float64)
     if labels is None:
         return 1.0 - _as_float64(probabilities)
     probabilities = np.asarray(probabilities)

@@ -21,6 +21,7 @@ class _MarginalStage(CalibrationStage):
 
     def __init__(self, model: SplitConformalClassifier, score: LabelScore, alpha: float):
         self.model, self.score, self.alpha = model, score, alpha
+        self.any_namespace = score.any_namespace
 
     def score_rows(self, probabilities, labels):
         return self.score.true_label_scores(probabilities, labels), None, None
@@ -28,12 +29,6 @@ class _MarginalStage(CalibrationStage):
     def code_rows(self, probabilities, labels):
         codes = self.score.float16_codes(probabilities, labels)
         return None if codes is None else (codes, None, None)
-
-    def score_rows_on_device(self, probabilities, labels, xp):
-        scores = self.score.device_true_label_scores(probabilities, labels, xp)
-        if scores is None:
-            return super().score_rows_on_device(probabilities, labels, xp)
-        return scores, None, None
 
     def ranks(self, counts, tally):
         return np.array([conformal_rank(int(counts[0]), self.alpha)])

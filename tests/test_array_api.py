@@ -313,15 +313,15 @@ def test_score_functions_follow_the_input_namespace(namespace):
 @pytest.mark.parametrize("name", sorted(ESTIMATORS))
 @pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
 def test_cpu_tensors_take_the_numpy_path_and_give_tensors(name, dtype, monkeypatch):
-    from hcp._base import ConformalClassifierMixin
+    from hcp import _base
 
     hcp.set_config(cpu_tensors="numpy")  # inside the fixture's context, which restores it
 
     def refuse(*args, **kwargs):
         raise AssertionError("a CPU tensor went through the device code")
 
-    monkeypatch.setattr(ConformalClassifierMixin, "_map_on_device", refuse)
-    monkeypatch.setattr(ConformalClassifierMixin, "_fit_on_device", refuse)
+    # the device code's entry point, in fit and in every prediction
+    monkeypatch.setattr(_base, "device_probabilities", refuse)
     p, y = _data(3000, seed=21, dtype=dtype)
     reference = ESTIMATORS[name]().fit(p[:2000], y[:2000])
     model = ESTIMATORS[name]().fit(_torch(p[:2000]), torch.from_numpy(y[:2000]))
