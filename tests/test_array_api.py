@@ -261,9 +261,56 @@ def test_grid_adapters_on_device_match_numpy(namespace):
     bad[1, 2, 0] = 7
     with pytest.raises(ValueError, match=r"value 7 at position \(1, 2, 0\) is outside 0..5"):
         grid_to_rows(convert(volume), convert(bad))
-    with pytest.raises(ValueError, match="index: expected increasing voxel indices"):
+    with pytest.raises(ValueError, match="index: contains duplicate voxel indices"):
         rows_to_grid(got.labels, convert(np.zeros(got.labels.shape[0], dtype=np.int64)),
                      (5, 4, 3), fill=255)
+
+
+@pytest.mark.parametrize("namespace", sorted(NAMESPACES))
+def test_the_grid_contract_is_the_same_for_numpy_and_device_arrays(namespace):
+    """One contract (hcp/occ/grid.py): indices unique in any order, float16/32/64 volumes,
+    representable fills — the same answers and the same errors for every namespace."""
+    from hcp.occ import grid_to_rows, rows_to_grid, softmax
+
+    convert = NAMESPACES[namespace]
+    rng = np.random.default_rng(13)
+    values = rng.integers(0, 9, size=7).astype(np.uint8)
+    index = rng.permutation(24)[:7].astype(np.int64)  # unique, not increasing
+    expected = rows_to_grid(values, index, (2, 3, 4), fill=255)
+    got = rows_to_grid(convert(values), convert(index), (2, 3, 4), fill=255)
+    np.testing.assert_array_equal(_host(got), expected)
+    assert expected[np.unravel_index(index, (2, 3, 4))].tolist() == values.tolist()
+    wide = rng.random((7, 3)).astype(np.float32)
+    np.testing.assert_array_equal(_host(rows_to_grid(convert(wide), convert(index), (2, 3, 4))),
+                                  rows_to_grid(wide, index, (2, 3, 4)))
+    twice = index.copy()
+    twice[3] = twice[5]
+    for source in (np, convert):
+        array = (lambda a: a) if source is np else convert
+        with pytest.raises(ValueError, match="index: contains duplicate voxel indices"):
+            rows_to_grid(array(values), array(twice), (2, 3, 4), fill=255)
+        with pytest.raises(ValueError, match="index: value 30 at position 1 is outside 0..23"):
+            rows_to_grid(array(values[:2]), array(np.array([0, 30])), (2, 3, 4))
+        with pytest.raises(ValueError, match="fill: 300"):
+            rows_to_grid(array(values), array(index), (2, 3, 4), fill=300)
+        with pytest.raises(TypeError, match="probs: dtype .*int64 is not float16, float32"):
+            grid_to_rows(array(np.zeros((2, 1, 1, 1), dtype=np.int64)))
+        with pytest.raises(TypeError, match="logits: dtype .*int32 is not float16, float32"):
+            softmax(array(np.zeros((2, 3), dtype=np.int32)))
+    logits = (rng.normal(size=(4, 6)) * 20).astype(np.float32)
+    np.testing.assert_allclose(_host(softmax(convert(logits), axis=1)), softmax(logits, axis=1),
+                               rtol=1e-6)
+
+
+def test_bfloat16_volumes_are_tensors_only_and_exact():
+    from hcp.occ import grid_to_rows
+
+    volume = torch.rand(3, 2, 2, 2).to(torch.bfloat16)
+    rows = grid_to_rows(volume)
+    assert rows.rows.dtype == torch.bfloat16
+    np.testing.assert_array_equal(
+        rows.rows.float().numpy(),
+        grid_to_rows(volume.float().numpy()).rows)
 
 
 def test_predict_scan_on_device_beyond_32_classes():

@@ -6,6 +6,13 @@ conformal core works on ``(n, K)`` rows. :func:`grid_to_rows` keeps the voxels t
 (label not ``ignore_index``, ``valid`` true), remembers their flat C-order indices, and
 :func:`rows_to_grid` scatters per-row results (labels, set sizes, packed sets, or whole
 ``(n, K)`` rows) back into a volume.
+
+One contract for every input, numpy arrays and torch tensors (any device) or other Array API
+arrays alike, with the same errors: volumes and logits are float16, float32 or float64 (a
+tensor may also be bfloat16, which numpy lacks); labels are integers in ``0..K-1`` or
+``ignore_index``; ``valid`` is bool; a voxel index given to :func:`rows_to_grid` holds each
+voxel at most once, in any order, inside the grid; a fill value must be representable in the
+values' dtype exactly. Device inputs give results of their own namespace on their device.
 """
 
 from __future__ import annotations
@@ -70,27 +77,52 @@ def softmax(logits: np.ndarray, axis: int = 0) -> np.ndarray:
     >>> softmax(np.array([[0.0, np.log(3.0)]]), axis=1).round(3).tolist()
     [[0.25, 0.75]]
     """
-    array = np.asarray(logits)
-    if array.dtype not in _FLOAT_DTYPES:
-        raise TypeError(f"logits: dtype {array.dtype} is not float16, float32 or float64")
-    if array.ndim == 0:
+    xp = foreign_namespace(logits)
+    array = np.asarray(logits) if xp is None else logits
+    _check_float_dtype(array.dtype, xp, "logits")
+    if len(array.shape) == 0:
         raise ValueError("logits: expected at least one dimension, got a scalar")
-    work_dtype = np.float64 if array.dtype == np.float64 else np.float32
-    out = array.astype(work_dtype, copy=True)
-    out -= out.max(axis=axis, keepdims=True)
-    np.exp(out, out=out)
-    out /= out.sum(axis=axis, keepdims=True)
+    return _softmax(array, axis, np if xp is None else xp)
+
+
+def _softmax(array: Any, axis: int, xp: Any) -> Any:
+    """The softmax of :func:`softmax` in namespace ``xp`` (numpy or another Array API one):
+    float64 work for float64 input, float32 otherwise; the same operations in the same order
+    in every namespace."""
+    work = xp.float64 if array.dtype == xp.float64 else xp.float32
+    out = xp.astype(array, work, copy=True) if xp is not np else array.astype(work, copy=True)
+    out -= xp.max(out, axis=axis, keepdims=True)
+    out = np.exp(out, out=out) if xp is np else xp.exp(out)
+    out /= xp.sum(out, axis=axis, keepdims=True)
     return out
 
 
-def _check_volume(probs: np.ndarray, name: str) -> np.ndarray:
-    array = np.asarray(probs)
-    if array.ndim != 4:
-        raise ValueError(f"{name}: expected shape (K, X, Y, Z), got {array.shape}")
-    if array.dtype not in _FLOAT_DTYPES:
-        raise TypeError(f"{name}: dtype {array.dtype} is not float16, float32 or float64")
-    if array.shape[0] < 1:
-        raise ValueError(f"{name}: class axis has length 0")
+#: The floating dtypes of every input: float16/32/64, and torch's bfloat16 (a tensor only;
+#: numpy has no such dtype).
+_DTYPE_NAMES = "float16, float32, float64 or (tensors) bfloat16"
+
+
+def _check_float_dtype(dtype: Any, xp: Any, name: str) -> None:
+    """Refuse a dtype outside :data:`_DTYPE_NAMES`, with the same message in every namespace."""
+    if xp is None:
+        allowed = dtype in _FLOAT_DTYPES
+    else:
+        allowed = any(hasattr(xp, kind) and dtype == getattr(xp, kind)
+                      for kind in ("float16", "float32", "float64")) or (
+            str(dtype) == "torch.bfloat16")
+    if not allowed:
+        raise TypeError(f"{name}: dtype {dtype} is not {_DTYPE_NAMES}")
+
+
+def _check_volume(probs: Any, name: str, xp: Any = None) -> Any:
+    """A ``(K, X, Y, Z)`` volume of a floating dtype (numpy, or an array of namespace ``xp``)."""
+    array = np.asarray(probs) if xp is None else probs
+    shape = tuple(array.shape)
+    if len(shape) != 4:
+        raise ValueError(f"{name}: expected shape (K, X, Y, Z), got {shape}")
+    _check_float_dtype(array.dtype, xp, name)
+    if shape[0] < 1:
+        raise ValueError(f"{name}: class axis has length 0 in shape {shape}")
     return array
 
 
@@ -158,7 +190,7 @@ def grid_to_rows(
 
     Parameters
     ----------
-    probs : ndarray of shape (K, X, Y, Z), float16/32/64
+    probs : ndarray of shape (K, X, Y, Z), float16/32/64 (a tensor: also bfloat16)
         Probabilities (or logits with ``logits=True``); may be a memory map. Row sums are not
         checked here, the conformal estimators check them.
     labels : ndarray of shape (X, Y, Z), integer, optional
@@ -201,9 +233,6 @@ def grid_to_rows(
     """
     if order not in ("C", "F"):
         raise ValueError(f"order: expected 'C' or 'F', got {order!r}")
-    xp = foreign_namespace(probs)
-    if xp is not None:
-        return _grid_to_rows_on_device(probs, labels, valid, logits, ignore_index, xp)
     return _grid_to_rows(probs, labels, valid, logits, ignore_index, order, None)
 
 
@@ -229,53 +258,82 @@ class PlaneBuffer:
 
 
 class _KeptVoxels(NamedTuple):
-    columns: np.ndarray  # (K, V) class planes of the volume
-    voxels: np.ndarray  # (n,) int64 flat indices of the kept voxels, ascending
-    labels: np.ndarray | None  # (n,) their labels
+    columns: Any  # (K, V) class planes of the volume
+    voxels: Any  # (n,) int64 flat indices of the kept voxels, ascending
+    labels: Any  # (n,) their labels, or None
     everything: bool  # every voxel is kept
 
 
+def _in_namespace(value: Any, xp: Any, device: Any) -> Any:
+    """``value`` as an array of the volume's namespace (numpy: ``np.asarray``)."""
+    if xp is None:
+        return np.asarray(value)
+    return value if foreign_namespace(value) is not None else from_numpy(
+        np.asarray(value), xp, device)
+
+
 def _kept_voxels(probs: Any, labels: Any, valid: Any, ignore_index: int) -> _KeptVoxels:
-    """The checked volume's class planes and the voxels :func:`grid_to_rows` keeps."""
-    volume = _check_volume(probs, "probs")
-    n_classes = volume.shape[0]
-    grid_shape = volume.shape[1:]
+    """The checked volume's class planes and the voxels :func:`grid_to_rows` keeps, in the
+    volume's namespace (numpy, or an Array API array on its device): one contract for both."""
+    xp = foreign_namespace(probs)
+    space = np if xp is None else xp
+    volume = _check_volume(probs, "probs", xp)
+    device = None if xp is None else device_of(volume)
+    n_classes, grid_shape = int(volume.shape[0]), tuple(volume.shape[1:])
     n_voxels = int(np.prod(grid_shape))
 
-    keep: np.ndarray | None = None
-    label_array: np.ndarray | None = None
+    keep = None
+    flat_labels = None
     if labels is not None:
-        label_array = np.asarray(labels)
-        if label_array.shape != grid_shape:
+        label_array = _in_namespace(labels, xp, device)
+        if tuple(label_array.shape) != grid_shape:
             raise ValueError(
-                f"labels: shape {label_array.shape} does not match the grid {grid_shape} "
-                f"of probs {volume.shape}"
+                f"labels: shape {tuple(label_array.shape)} does not match the grid "
+                f"{grid_shape} of probs {tuple(volume.shape)}"
             )
-        check_labels(label_array, n_classes, ignore_index, "labels")
-        keep = label_array != ignore_index
+        if xp is None:
+            check_labels(label_array, n_classes, ignore_index, "labels")
+        else:
+            if not xp.isdtype(label_array.dtype, "integral"):
+                raise TypeError(f"labels: dtype {label_array.dtype} is not an integer type")
+            bad = (((label_array < 0) | (label_array >= n_classes))
+                   & (label_array != ignore_index))
+            if bool(xp.any(bad)):  # the numpy check names the first bad voxel
+                check_labels(to_numpy(label_array), n_classes, ignore_index, "labels")
+        flat_labels = space.reshape(label_array, (n_voxels,))
+        keep = flat_labels != ignore_index
     if valid is not None:
-        valid_array = np.asarray(valid)
-        if valid_array.dtype != np.bool_:
+        valid_array = _in_namespace(valid, xp, device)
+        if valid_array.dtype != space.bool:
             raise TypeError(f"valid: dtype {valid_array.dtype} is not bool")
-        if valid_array.shape != grid_shape:
+        if tuple(valid_array.shape) != grid_shape:
             raise ValueError(
-                f"valid: shape {valid_array.shape} does not match the grid {grid_shape} "
-                f"of probs {volume.shape}"
+                f"valid: shape {tuple(valid_array.shape)} does not match the grid "
+                f"{grid_shape} of probs {tuple(volume.shape)}"
             )
-        keep = valid_array.copy() if keep is None else (keep & valid_array)
+        flat_valid = space.reshape(valid_array, (n_voxels,))
+        keep = flat_valid if keep is None else (keep & flat_valid)
 
     if keep is None:
-        index = np.arange(n_voxels, dtype=np.int64)
+        index = space.arange(n_voxels, dtype=space.int64, **({} if xp is None else
+                                                             {"device": device}))
+    elif xp is None:
+        index = np.flatnonzero(keep).astype(np.int64, copy=False)
     else:
-        index = np.flatnonzero(keep.reshape(-1)).astype(np.int64, copy=False)
-    kept_labels = None if label_array is None else label_array.reshape(-1)[index]
-    return _KeptVoxels(volume.reshape(n_classes, n_voxels), index, kept_labels, keep is None)
+        index = xp.astype(xp.nonzero(keep)[0], xp.int64)
+    kept_labels = None if flat_labels is None else space.take(flat_labels, index)
+    columns = space.reshape(volume, (n_classes, n_voxels))
+    return _KeptVoxels(columns, index, kept_labels, keep is None)
 
 
 def _grid_to_rows(probs: Any, labels: Any, valid: Any, logits: bool, ignore_index: int,
                   order: str, buffer: PlaneBuffer | None) -> GridRows:
-    """:func:`grid_to_rows` of a numpy volume; F-ordered rows go into ``buffer`` if given."""
+    """:func:`grid_to_rows`; numpy F-ordered rows go into ``buffer`` if given."""
     columns, index, kept_labels, everything = _kept_voxels(probs, labels, valid, ignore_index)
+    xp = foreign_namespace(columns)
+    if xp is not None:  # one gather of the kept voxels where the volume lives
+        rows = xp.take(xp.permute_dims(columns, (1, 0)), index, axis=0)
+        return GridRows(_softmax(rows, 1, xp) if logits else rows, kept_labels, index)
     # (K, V) -> (V, K) is a free view; fancy indexing on its first axis gathers the kept
     # voxels straight into a C-contiguous (n, K) block: one pass over the kept bytes.
     if order == "F" and not logits:
@@ -288,7 +346,7 @@ def _grid_to_rows(probs: Any, labels: Any, valid: Any, logits: bool, ignore_inde
     else:
         rows = columns.T[index] if not everything else np.ascontiguousarray(columns.T)
     if logits:
-        rows = softmax(rows, axis=1)
+        rows = _softmax(rows, 1, np)
         if order == "F":
             rows = np.asfortranarray(rows)
     return GridRows(rows, kept_labels, index)
@@ -323,7 +381,9 @@ def rows_to_grid(
     values : ndarray of shape (n,) or (n, K)
         One value per row (a label, a set size, a packed set, ...) or one row of K values.
     index : ndarray of shape (n,), integer
-        Flat C-order voxel indices, as returned by :func:`grid_to_rows`; no duplicates.
+        Flat C-order voxel indices in ``0..X*Y*Z-1``, each at most once, in any order (as
+        returned by :func:`grid_to_rows`: increasing). The same contract for numpy and for
+        device arrays.
     grid_shape : tuple of int
         The ``(X, Y, Z)`` grid shape.
     fill : scalar, default 0
@@ -347,140 +407,67 @@ def rows_to_grid(
     Device values (a torch tensor, …) give a grid of their namespace on their device.
     """
     xp = foreign_namespace(values)
-    if xp is not None:
-        return _rows_to_grid_on_device(values, index, grid_shape, fill, xp)
-    value_array = np.asarray(values)
-    index_array = np.asarray(index)
+    space = np if xp is None else xp
+    value_array = np.asarray(values) if xp is None else values
+    device = None if xp is None else device_of(values)
+    index_array = _in_namespace(index, xp, device)
     shape = tuple(int(s) for s in grid_shape)
     if any(s < 0 for s in shape):
         raise ValueError(f"grid_shape: negative extent in {shape}")
     n_voxels = int(np.prod(shape))
-    if value_array.ndim not in (1, 2):
-        raise ValueError(f"values: expected shape (n,) or (n, K), got {value_array.shape}")
-    if index_array.ndim != 1 or not np.issubdtype(index_array.dtype, np.integer):
-        raise TypeError(
-            f"index: expected a 1-D integer array, got shape {index_array.shape} "
-            f"and dtype {index_array.dtype}"
-        )
-    if index_array.shape[0] != value_array.shape[0]:
-        raise ValueError(
-            f"index: length {index_array.shape[0]} does not match values' "
-            f"{value_array.shape[0]} rows"
-        )
-    if index_array.size:
-        outside = (index_array < 0) | (index_array >= n_voxels)
-        if outside.any():
-            at = int(np.argmax(outside))
-            raise ValueError(
-                f"index: value {int(index_array[at])} at position {at} is outside "
-                f"0..{n_voxels - 1} for grid {shape}"
-            )
-        seen = np.zeros(n_voxels, dtype=np.bool_)
-        seen[index_array] = True
-        if int(seen.sum()) != index_array.shape[0]:
-            raise ValueError("index: contains duplicate voxel indices")
-
-    fill_value = _exact_fill(fill, value_array.dtype)
-
-    if value_array.ndim == 1:
-        out = np.full(n_voxels, fill_value, dtype=value_array.dtype)
-        out[index_array] = value_array
-        return out.reshape(shape)
-    n_classes = value_array.shape[1]
-    out = np.full((n_classes, n_voxels), fill_value, dtype=value_array.dtype)
-    out[:, index_array] = value_array.T
-    return out.reshape((n_classes, *shape))
-
-
-def _on_device(value: Any, xp: Any, device: Any) -> Any:
-    return value if foreign_namespace(value) is not None else from_numpy(
-        np.asarray(value), xp, device)
-
-
-def _grid_to_rows_on_device(probs: Any, labels: Any, valid: Any, logits: bool,
-                            ignore_index: int, xp: Any) -> GridRows:
-    """:func:`grid_to_rows` where the volume lives: one gather of the kept voxels."""
-    shape = tuple(probs.shape)
-    if len(shape) != 4:
-        raise ValueError(f"probs: expected shape (K, X, Y, Z), got {shape}")
-    if not xp.isdtype(probs.dtype, "real floating"):
-        raise TypeError(f"probs: dtype {probs.dtype} is not a floating type")
-    if shape[0] < 1:
-        raise ValueError(f"probs: class axis has length 0 in shape {shape}")
-    n_classes, grid_shape = shape[0], shape[1:]
-    n_voxels = int(np.prod(grid_shape))
-    device = device_of(probs)
-    keep = None
-    flat_labels = None
-    if labels is not None:
-        label_array = _on_device(labels, xp, device)
-        if tuple(label_array.shape) != grid_shape:
-            raise ValueError(
-                f"labels: shape {tuple(label_array.shape)} does not match the grid "
-                f"{grid_shape} of probs {shape}"
-            )
-        if not xp.isdtype(label_array.dtype, "integral"):
-            raise TypeError(f"labels: dtype {label_array.dtype} is not an integer type")
-        flat_labels = xp.reshape(label_array, (n_voxels,))
-        bad = ((flat_labels < 0) | (flat_labels >= n_classes)) & (flat_labels != ignore_index)
-        if bool(xp.any(bad)):
-            check_labels(to_numpy(label_array), n_classes, ignore_index, "labels")  # raises
-        keep = flat_labels != ignore_index
-    if valid is not None:
-        valid_array = _on_device(valid, xp, device)
-        if valid_array.dtype != xp.bool:
-            raise TypeError(f"valid: dtype {valid_array.dtype} is not bool")
-        if tuple(valid_array.shape) != grid_shape:
-            raise ValueError(
-                f"valid: shape {tuple(valid_array.shape)} does not match the grid "
-                f"{grid_shape} of probs {shape}"
-            )
-        flat_valid = xp.reshape(valid_array, (n_voxels,))
-        keep = flat_valid if keep is None else (keep & flat_valid)
-    columns = xp.permute_dims(xp.reshape(probs, (n_classes, n_voxels)), (1, 0))
-    if keep is None:
-        index = xp.arange(n_voxels, dtype=xp.int64, device=device)
-    else:
-        index = xp.astype(xp.nonzero(keep)[0], xp.int64)
-    rows = xp.take(columns, index, axis=0)
-    if logits:
-        work = xp.float64 if rows.dtype == xp.float64 else xp.float32
-        shifted = xp.astype(rows, work) - xp.astype(xp.max(rows, axis=1, keepdims=True), work)
-        exp = xp.exp(shifted)
-        rows = exp / xp.sum(exp, axis=1, keepdims=True)
-    kept_labels = None if flat_labels is None else xp.take(flat_labels, index)
-    return GridRows(rows, kept_labels, index)
-
-
-def _rows_to_grid_on_device(values: Any, index: Any, grid_shape: tuple[int, ...],
-                            fill: float | int, xp: Any) -> Any:
-    """:func:`rows_to_grid` where the values live (the index as returned by grid_to_rows:
-    increasing, no duplicates)."""
-    shape = tuple(int(s) for s in grid_shape)
-    if any(s < 0 for s in shape):
-        raise ValueError(f"grid_shape: negative extent in {shape}")
-    n_voxels = int(np.prod(shape))
-    device = device_of(values)
-    index_array = _on_device(index, xp, device)
-    value_shape = tuple(values.shape)
+    value_shape = tuple(value_array.shape)
     if len(value_shape) not in (1, 2):
         raise ValueError(f"values: expected shape (n,) or (n, K), got {value_shape}")
-    if len(index_array.shape) != 1 or index_array.shape[0] != value_shape[0]:
+    if len(index_array.shape) != 1 or not space.isdtype(index_array.dtype, "integral"):
+        raise TypeError(
+            f"index: expected a 1-D integer array, got shape {tuple(index_array.shape)} "
+            f"and dtype {index_array.dtype}"
+        )
+    if index_array.shape[0] != value_shape[0]:
         raise ValueError(
-            f"index: shape {tuple(index_array.shape)} does not match values' "
+            f"index: length {index_array.shape[0]} does not match values' "
             f"{value_shape[0]} rows"
         )
-    if index_array.shape[0]:
-        in_order = index_array[1:] > index_array[:-1]
-        if bool(xp.any(index_array < 0) | xp.any(index_array >= n_voxels)
-                | ~xp.all(in_order)):
-            raise ValueError(
-                f"index: expected increasing voxel indices in 0..{n_voxels - 1} for grid "
-                f"{shape} (as returned by grid_to_rows)"
-            )
-    out_shape = (n_voxels,) + value_shape[1:]
-    grid = xp.full(out_shape, fill, dtype=values.dtype, device=device)
-    grid = scatter_rows(grid, index_array, values, xp)
+    index_array, value_array = _unique_index(index_array, value_array, n_voxels, shape, space)
+    fill_value = _exact_fill(fill, np.dtype(to_numpy(value_array[0:0, ...]).dtype) if xp is not None
+                             else value_array.dtype)
+    if xp is None:  # numpy: C-ordered (K, X, Y, Z) grids written in place
+        if len(value_shape) == 1:
+            out = np.full(n_voxels, fill_value, dtype=value_array.dtype)
+            out[index_array] = value_array
+            return out.reshape(shape)
+        out = np.full((value_shape[1], n_voxels), fill_value, dtype=value_array.dtype)
+        out[:, index_array] = value_array.T
+        return out.reshape((value_shape[1], *shape))
+    grid = xp.full((n_voxels,) + value_shape[1:], fill_value.item(), dtype=values.dtype,
+                   device=device)
+    grid = scatter_rows(grid, index_array, value_array, xp)
     if len(value_shape) == 1:
         return xp.reshape(grid, shape)
     return xp.reshape(xp.permute_dims(grid, (1, 0)), (value_shape[1], *shape))
+
+
+def _unique_index(index: Any, values: Any, n_voxels: int, shape: tuple[int, ...],
+                  space: Any) -> tuple[Any, Any]:
+    """Check the contract of a voxel index (numpy or any namespace alike): every entry in
+    ``0..n_voxels-1`` and no entry twice, in any order. Returns the index and the values
+    in increasing index order (unchanged when already increasing, as from
+    :func:`grid_to_rows`)."""
+    if index.shape[0] == 0:
+        return index, values
+    outside = (index < 0) | (index >= n_voxels)
+    if bool(space.any(outside)):
+        at = int(to_numpy(space.argmax(space.astype(outside, space.int8))) if space is not np
+                 else np.argmax(outside))
+        raise ValueError(
+            f"index: value {int(index[at])} at position {at} is outside "
+            f"0..{n_voxels - 1} for grid {shape}"
+        )
+    if bool(space.all(index[1:] > index[:-1])):
+        return index, values
+    order = space.argsort(index, stable=True) if space is not np else np.argsort(
+        index, kind="stable")
+    index = space.take(index, order)
+    if bool(space.any(index[1:] == index[:-1])):
+        raise ValueError("index: contains duplicate voxel indices")
+    return index, space.take(values, order, axis=0)
