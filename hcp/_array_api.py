@@ -40,6 +40,7 @@ from hcp.config import get_config
 
 __all__ = [
     "foreign_namespace",
+    "namespace_of",
     "to_numpy",
     "from_numpy",
     "numpy_dtype",
@@ -127,6 +128,27 @@ def host_view(array: Any) -> np.ndarray | None:
             or str(array.dtype) not in _HOST_TORCH_DTYPES):
         return None
     return array.detach().resolve_neg().numpy()
+
+
+def namespace_of(array: Any) -> Any:
+    """The Array API namespace an algorithm written once runs in for ``array``: the array's own
+    (torch, array-api-strict, …), or numpy's through :mod:`array_api_compat` (which gives numpy
+    1.x the standard's names, ``isdtype``, ``astype``, ``permute_dims``, ``bool``, and returns
+    plain numpy arrays), as scikit-learn's ``get_namespace`` does.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> xp = namespace_of(np.zeros(2))
+    >>> type(xp.astype(np.zeros(2), xp.int64)).__name__
+    'ndarray'
+    """
+    xp = foreign_namespace(array)
+    if xp is not None:
+        return xp
+    import array_api_compat.numpy
+
+    return array_api_compat.numpy
 
 
 def as_host(value: Any) -> Any:

@@ -549,13 +549,16 @@ def check_class_set(values: Any, n_classes: int, name: str) -> np.ndarray:
     return np.array(sorted(items), dtype=np.int64)
 
 
-def check_sets(sets: Any, name: str = "sets") -> np.ndarray:
-    """Validate a ``(n, K)`` boolean prediction-set array."""
-    array = np.asarray(sets)
-    if array.dtype != np.bool_:
+def check_sets(sets: Any, name: str = "sets") -> Any:
+    """Validate a ``(n, K)`` boolean prediction-set array: numpy (anything array-like is read
+    as numpy) or an Array API array, which is returned as it is (the same checks)."""
+    from hcp._array_api import foreign_namespace, namespace_of
+
+    array = sets if foreign_namespace(sets) is not None else np.asarray(sets)
+    if array.dtype != namespace_of(array).bool:
         raise TypeError(f"{name}: expected a boolean array (n, K), got dtype {array.dtype}")
-    if array.ndim != 2:
-        raise ValueError(f"{name}: expected a 2-D array (n, K), got shape {array.shape}")
+    if len(array.shape) != 2:
+        raise ValueError(f"{name}: expected a 2-D array (n, K), got shape {tuple(array.shape)}")
     return array
 
 

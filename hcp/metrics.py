@@ -15,6 +15,7 @@ from hcp._array_api import (
     device_labels,
     device_of,
     foreign_namespace,
+    namespace_of,
     take_labels,
     to_numpy,
 )
@@ -37,39 +38,36 @@ __all__ = [
 ]
 
 
-def _device_sets(sets: Any, xp: Any, name: str = "sets") -> Any:
-    if sets.dtype != xp.bool:
-        raise TypeError(f"{name}: expected a boolean array (n, K), got dtype {sets.dtype}")
-    if len(sets.shape) != 2:
-        raise ValueError(f"{name}: expected a 2-D array (n, K), got shape {tuple(sets.shape)}")
-    return sets
+def _labels_like(y: Any, n_classes: int, n_rows: int, like: Any) -> Any:
+    """Checked class indices, numpy for numpy ``like``, else int64 on ``like``'s device."""
+    xp = foreign_namespace(like)
+    if xp is None:
+        return check_labels(as_host(y), n_classes, n_rows, name="y")
+    return device_labels(y, n_classes, n_rows, xp, device_of(like))
 
 
-def _class_counts_on_device(labels: Any, flags: Any | None, n_classes: int, xp: Any) -> Any:
-    """Per class: rows (``flags`` None) or flagged rows, int64 on the device."""
-    classes = xp.arange(n_classes, dtype=labels.dtype, device=device_of(labels))
-    one_hot = labels[:, None] == classes[None, :]
-    if flags is not None:
-        one_hot = one_hot & flags[:, None]
-    return xp.sum(xp.astype(one_hot, xp.int64), axis=0)
-
-
-def _ratio_or_nan(hits: Any, support: Any, xp: Any) -> Any:
-    support = xp.astype(support, xp.float64)
+def _class_rates(labels: Any, flags: Any, n_classes: int) -> Any:
+    """Per class, the share of its rows whose flag is set (NaN for a class without rows), as
+    float64 in the labels' namespace."""
+    xp = namespace_of(labels)
+    if foreign_namespace(labels) is None:  # numpy: two bincounts, no (n, K) one-hot
+        support = np.bincount(labels, minlength=n_classes).astype(np.float64)
+        hits = np.bincount(labels, weights=flags, minlength=n_classes)
+    else:
+        classes = xp.arange(n_classes, dtype=labels.dtype, device=device_of(labels))
+        one_hot = labels[:, None] == classes[None, :]
+        support = xp.astype(xp.sum(xp.astype(one_hot, xp.int64), axis=0), xp.float64)
+        hits = xp.astype(xp.sum(xp.astype(one_hot & flags[:, None], xp.int64), axis=0),
+                         xp.float64)
     safe = xp.where(support > 0, support, xp.ones_like(support))
-    return xp.where(support > 0, xp.astype(hits, xp.float64) / safe, xp.nan)
+    return xp.where(support > 0, hits / safe, xp.nan)
 
 
-def _covered_on_device(sets: Any, y: Any, xp: Any) -> tuple[Any, Any, Any]:
-    sets = _device_sets(sets, xp)
-    labels = device_labels(y, sets.shape[1], sets.shape[0], xp, device_of(sets))
-    return sets, labels, take_labels(sets, labels, xp)
-
-
-def _covered(sets: Any, y: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _covered(sets: Any, y: Any) -> tuple[Any, Any, Any]:
+    """The checked sets, labels, and whether each row's set holds its label."""
     sets = check_sets(sets)
-    labels = check_labels(y, sets.shape[1], sets.shape[0], name="y")
-    return sets, labels, sets[np.arange(labels.shape[0]), labels]
+    labels = _labels_like(y, sets.shape[1], sets.shape[0], sets)
+    return sets, labels, take_labels(sets, labels, namespace_of(sets))
 
 
 def coverage(sets: Any, y: Any) -> float:
@@ -80,36 +78,23 @@ def coverage(sets: Any, y: Any) -> float:
     >>> coverage([[True, False], [True, True]], [1, 1])
     0.5
     """
-    xp = foreign_namespace(sets)
-    if xp is not None:
-        _, _, covered = _covered_on_device(sets, y, xp)
-        n_rows = covered.shape[0]
-        return float(xp.sum(xp.astype(covered, xp.int64))) / n_rows if n_rows else float("nan")
     _, _, covered = _covered(sets, y)
-    return float(covered.mean()) if covered.size else float("nan")
+    xp = namespace_of(covered)
+    n_rows = covered.shape[0]
+    return float(xp.sum(xp.astype(covered, xp.int64))) / n_rows if n_rows else float("nan")
 
 
 def class_coverage(sets: Any, y: Any) -> np.ndarray:
     """Per-class coverage ``c_y``: fraction of rows labelled ``y`` whose set contains ``y``
-    (NaN for classes without rows).
+    (NaN for classes without rows); a device array of float64 for device sets.
 
     Examples
     --------
     >>> class_coverage([[True, False], [True, True], [False, False]], [0, 1, 1]).tolist()
     [1.0, 0.5]
     """
-    xp = foreign_namespace(sets)
-    if xp is not None:  # a device array of float64, like the input's namespace
-        sets, labels, covered = _covered_on_device(sets, y, xp)
-        k = sets.shape[1]
-        return _ratio_or_nan(_class_counts_on_device(labels, covered, k, xp),
-                             _class_counts_on_device(labels, None, k, xp), xp)
     sets, labels, covered = _covered(sets, y)
-    k = sets.shape[1]
-    support = np.bincount(labels, minlength=k).astype(np.float64)
-    hits = np.bincount(labels, weights=covered, minlength=k)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(support > 0, hits / support, np.nan)
+    return _class_rates(labels, covered, sets.shape[1])
 
 
 def coverage_gap(sets: Any, y: Any, alpha: Any, empty_class: Any = 0) -> float:
@@ -153,19 +138,16 @@ def average_set_size(sets: Any, empty_class: Any = 0) -> float:
     >>> average_set_size([[True, True, False], [True, False, False]])
     0.5
     """
-    xp = foreign_namespace(sets)
-    if xp is not None:
-        sets = _device_sets(sets, xp)
-        if sets.shape[0] == 0:
-            return float("nan")
-        columns = np.flatnonzero(~background_mask(sets.shape[1], empty_class))
-        kept = xp.take(sets, xp.asarray(columns, device=device_of(sets)), axis=1)
-        return float(xp.sum(xp.astype(kept, xp.int64))) / sets.shape[0]
     sets = check_sets(sets)
-    occupied = ~background_mask(sets.shape[1], empty_class)
     if sets.shape[0] == 0:
         return float("nan")
-    return float(sets[:, occupied].sum(dtype=np.int64) / sets.shape[0])
+    xp = namespace_of(sets)
+    columns = np.flatnonzero(~background_mask(sets.shape[1], empty_class))
+    if foreign_namespace(sets) is None:
+        kept = sets[:, columns]
+    else:
+        kept = xp.take(sets, xp.asarray(columns, device=device_of(sets)), axis=1)
+    return float(xp.sum(xp.astype(kept, xp.int64))) / sets.shape[0]
 
 
 def occupied_recall(occupied: Any, y: Any, n_classes: int) -> np.ndarray:
@@ -176,24 +158,12 @@ def occupied_recall(occupied: Any, y: Any, n_classes: int) -> np.ndarray:
     >>> occupied_recall([True, False, True], [1, 1, 2], 3).tolist()
     [nan, 0.5, 1.0]
     """
-    xp = foreign_namespace(occupied)
-    if xp is not None:
-        if occupied.dtype != xp.bool or len(occupied.shape) != 1:
-            raise TypeError(
-                f"occupied: expected a 1-D boolean array, got {occupied.dtype} "
-                f"{tuple(occupied.shape)}"
-            )
-        labels = device_labels(y, n_classes, occupied.shape[0], xp, device_of(occupied))
-        return _ratio_or_nan(_class_counts_on_device(labels, occupied, n_classes, xp),
-                             _class_counts_on_device(labels, None, n_classes, xp), xp)
-    mask = np.asarray(occupied)
-    if mask.dtype != np.bool_ or mask.ndim != 1:
-        raise TypeError(f"occupied: expected a 1-D boolean array, got {mask.dtype} {mask.shape}")
-    labels = check_labels(y, n_classes, mask.shape[0], name="y")
-    support = np.bincount(labels, minlength=n_classes).astype(np.float64)
-    hits = np.bincount(labels, weights=mask, minlength=n_classes)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(support > 0, hits / support, np.nan)
+    mask = occupied if foreign_namespace(occupied) is not None else np.asarray(occupied)
+    if mask.dtype != namespace_of(mask).bool or len(mask.shape) != 1:
+        raise TypeError(
+            f"occupied: expected a 1-D boolean array, got {mask.dtype} {tuple(mask.shape)}")
+    labels = _labels_like(y, n_classes, mask.shape[0], mask)
+    return _class_rates(labels, mask, n_classes)
 
 
 _SPLIT = 134217729.0  # 2**27 + 1: Veltkamp's split of a float64 into two 26-bit halves

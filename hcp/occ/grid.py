@@ -21,7 +21,14 @@ from typing import Any, NamedTuple, cast
 
 import numpy as np
 
-from hcp._array_api import device_of, foreign_namespace, from_numpy, scatter_rows, to_numpy
+from hcp._array_api import (
+    device_of,
+    foreign_namespace,
+    from_numpy,
+    namespace_of,
+    scatter_rows,
+    to_numpy,
+)
 
 __all__ = ["GridRows", "PlaneBuffer", "check_labels", "grid_to_rows", "rows_to_grid", "softmax"]
 
@@ -276,8 +283,8 @@ def _kept_voxels(probs: Any, labels: Any, valid: Any, ignore_index: int) -> _Kep
     """The checked volume's class planes and the voxels :func:`grid_to_rows` keeps, in the
     volume's namespace (numpy, or an Array API array on its device): one contract for both."""
     xp = foreign_namespace(probs)
-    space = np if xp is None else xp
     volume = _check_volume(probs, "probs", xp)
+    space = namespace_of(volume)
     device = None if xp is None else device_of(volume)
     n_classes, grid_shape = int(volume.shape[0]), tuple(volume.shape[1:])
     n_voxels = int(np.prod(grid_shape))
@@ -315,10 +322,9 @@ def _kept_voxels(probs: Any, labels: Any, valid: Any, ignore_index: int) -> _Kep
         keep = flat_valid if keep is None else (keep & flat_valid)
 
     if keep is None:
-        index = space.arange(n_voxels, dtype=space.int64, **({} if xp is None else
-                                                             {"device": device}))
+        index = space.arange(n_voxels, dtype=space.int64, device=device)
     elif xp is None:
-        index = np.flatnonzero(keep).astype(np.int64, copy=False)
+        index = np.flatnonzero(keep).astype(np.int64, copy=False)  # numpy's fastest nonzero
     else:
         index = xp.astype(xp.nonzero(keep)[0], xp.int64)
     kept_labels = None if flat_labels is None else space.take(flat_labels, index)
@@ -407,8 +413,8 @@ def rows_to_grid(
     Device values (a torch tensor, …) give a grid of their namespace on their device.
     """
     xp = foreign_namespace(values)
-    space = np if xp is None else xp
     value_array = np.asarray(values) if xp is None else values
+    space = namespace_of(value_array)
     device = None if xp is None else device_of(values)
     index_array = _in_namespace(index, xp, device)
     shape = tuple(int(s) for s in grid_shape)
@@ -457,16 +463,14 @@ def _unique_index(index: Any, values: Any, n_voxels: int, shape: tuple[int, ...]
         return index, values
     outside = (index < 0) | (index >= n_voxels)
     if bool(space.any(outside)):
-        at = int(to_numpy(space.argmax(space.astype(outside, space.int8))) if space is not np
-                 else np.argmax(outside))
+        at = int(space.argmax(space.astype(outside, space.int8)))
         raise ValueError(
             f"index: value {int(index[at])} at position {at} is outside "
             f"0..{n_voxels - 1} for grid {shape}"
         )
     if bool(space.all(index[1:] > index[:-1])):
         return index, values
-    order = space.argsort(index, stable=True) if space is not np else np.argsort(
-        index, kind="stable")
+    order = space.argsort(index, stable=True)
     index = space.take(index, order)
     if bool(space.any(index[1:] == index[:-1])):
         raise ValueError("index: contains duplicate voxel indices")
