@@ -25,7 +25,7 @@ from hcp.occ.grid import (
     grid_to_rows,
     rows_to_grid,
 )
-from hcp.occ.sets import pack_sets, packed_dtype
+from hcp.occ.sets import pack_sets
 from hcp.streaming import (
     PassTask,
     ReadLog,
@@ -364,43 +364,39 @@ def predict_scan(estimator: Any, probs: np.ndarray, valid: np.ndarray | None = N
     ((2, 2, 1), True)
     """
     xp = foreign_namespace(probs)
-    if xp is not None:
-        return _predict_scan_on_device(estimator, probs, valid, logits, xp)
-    grid_shape = np.shape(probs)[1:]
-    rows = grid_to_rows(probs, None, valid, logits=logits)
-    sets = estimator.predict_set(rows.rows)
-    packed = rows_to_grid(pack_sets(sets), rows.index, grid_shape,
-                          fill=0).astype(packed_dtype(sets.shape[1]))
-    occupied = None
-    if hasattr(estimator, "predict_occupied"):
-        occupied = rows_to_grid(estimator.predict_occupied(rows.rows), rows.index, grid_shape,
-                                fill=False).astype(bool)
-    return packed, occupied
-
-
-def _predict_scan_on_device(estimator: Any, probs: Any, valid: Any, logits: bool, xp: Any):
-    """:func:`predict_scan` for a device volume: rows, sets and packing stay on the device."""
-    grid_shape = tuple(probs.shape)[1:]
-    rows = grid_to_rows(probs, None, valid, logits=logits)
-    n_classes = int(probs.shape[0])
-    if n_classes > 63:
+    shape = tuple(int(n) for n in (probs.shape if xp is not None else np.shape(probs)))
+    grid_shape = shape[1:]
+    n_classes = shape[0] if shape else 0
+    if xp is not None and n_classes > 63:
         # Bits are summed in int64 on the device (torch has no unsigned 64-bit arithmetic).
         raise ValueError(
             f"probs: {n_classes} classes; packed sets on a device hold at most 63 "
             "(pass a numpy volume for up to 64)"
         )
+    rows = grid_to_rows(probs, None, valid, logits=logits)
     sets = estimator.predict_set(rows.rows)
-    weights = xp.asarray([1 << k for k in range(n_classes)], dtype=xp.int64,
-                         device=device_of(sets))
-    packed = xp.sum(xp.astype(sets, xp.int64) * weights[None, :], axis=1)
-    packed_grid = rows_to_grid(packed, rows.index, grid_shape, fill=0)
-    if not _is_torch(xp):  # the numpy path's dtype (uint32 up to 32 classes, then uint64)
-        packed_grid = xp.astype(packed_grid, xp.uint32 if n_classes <= 32 else xp.uint64)
+    packed = rows_to_grid(_packed_words(sets), rows.index, grid_shape, fill=0)
     occupied = None
     if hasattr(estimator, "predict_occupied"):
         occupied = rows_to_grid(estimator.predict_occupied(rows.rows), rows.index, grid_shape,
                                 fill=False)
-    return packed_grid, occupied
+    return packed, occupied
+
+
+def _packed_words(sets: Any) -> Any:
+    """One bitmask word per row of ``(n, K)`` sets (:func:`hcp.occ.pack_sets`), in the sets'
+    namespace: numpy uint32/uint64; on a device int64 (at most 63 classes) — torch keeps it,
+    whose unsigned types lack arithmetic; other namespaces get numpy's unsigned dtype."""
+    xp = foreign_namespace(sets)
+    if xp is None:
+        return pack_sets(sets)
+    n_classes = int(sets.shape[1])
+    weights = xp.asarray([1 << k for k in range(n_classes)], dtype=xp.int64,
+                         device=device_of(sets))
+    packed = xp.sum(xp.astype(sets, xp.int64) * weights[None, :], axis=1)
+    if _is_torch(xp):
+        return packed
+    return xp.astype(packed, xp.uint32 if n_classes <= 32 else xp.uint64)
 
 
 def _is_torch(xp: Any) -> bool:
