@@ -14,8 +14,7 @@ import hcp.alpha
 from hcp.cli._errors import CommandError
 from hcp.occ import LazyScans, grid_to_rows
 from hcp.occ.datasets import kitti360, nuscenes, semantickitti
-from hcp.occ.datasets._binary import reading
-from hcp.occ.datasets.model_outputs import pair_scans, read_probabilities
+from hcp.occ.datasets.model_outputs import pair_scans, read_label_array, read_probabilities
 
 __all__ = ["FORMATS", "InputStates", "PairLoader", "argmax_error_counts", "check_class_count",
            "check_folder", "class_names", "input_files", "paired_scans", "prob_pattern",
@@ -23,17 +22,6 @@ __all__ = ["FORMATS", "InputStates", "PairLoader", "argmax_error_counts", "check
 
 
 # -- dataset formats ------------------------------------------------------------------------
-def _read_npy_labels(path: Path) -> np.ndarray:
-    with reading(path):
-        labels = np.load(path, allow_pickle=False)
-    if labels.ndim != 3 or not np.issubdtype(labels.dtype, np.integer):
-        raise ValueError(
-            f"{path}: expected an integer (X, Y, Z) label array, got {labels.dtype} of shape "
-            f"{labels.shape}"
-        )
-    return labels
-
-
 def _with_invalid(reader: Callable[..., np.ndarray]) -> Callable[[Path], np.ndarray]:
     """Read a ``.label`` file, with the ``.invalid`` file beside it when there is one."""
 
@@ -70,7 +58,7 @@ FORMATS: dict[str, _Format] = {
         "labels.npz", nuscenes.read_labels, nuscenes.EMPTY_CLASS, nuscenes.CLASS_NAMES,
         recursive=True, label_scan_id=lambda relative: relative.parent.as_posix(),
     ),
-    "npy": _Format("*.npy", _read_npy_labels, 0, None),
+    "npy": _Format("*.npy", read_label_array, 0, None),
 }
 
 

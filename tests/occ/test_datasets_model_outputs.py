@@ -151,3 +151,23 @@ def test_pair_scans_lists_missing_and_extra(tmp_path):
     message = str(error.value)
     assert "2 scan(s) without a label file ['000005', '000015']" in message
     assert "1 scan(s) without a probability file ['000010']" in message
+
+
+def test_read_label_array_reads_integer_volumes_and_names_bad_files(tmp_path):
+    from hcp.occ.datasets.model_outputs import read_label_array
+
+    good = tmp_path / "good.npy"
+    np.save(good, np.arange(8, dtype=np.uint16).reshape(2, 2, 2))
+    np.testing.assert_array_equal(read_label_array(good), np.arange(8).reshape(2, 2, 2))
+    flat = tmp_path / "flat.npy"
+    np.save(flat, np.zeros(4, dtype=np.uint8))
+    with pytest.raises(ValueError, match=r"flat.npy: expected an integer \(X, Y, Z\) label"):
+        read_label_array(flat)
+    floats = tmp_path / "floats.npy"
+    np.save(floats, np.zeros((1, 1, 1)))
+    with pytest.raises(ValueError, match="floats.npy: expected an integer"):
+        read_label_array(floats)
+    empty = tmp_path / "empty.npy"
+    empty.write_bytes(b"")
+    with pytest.raises(ValueError, match="empty.npy: cannot read the file"):
+        read_label_array(empty)

@@ -16,7 +16,8 @@ import numpy as np
 from hcp.occ.datasets._binary import PathLike, reading
 from hcp.occ.grid import softmax
 
-__all__ = ["list_scans", "pair_scans", "read_probabilities", "write_probabilities"]
+__all__ = ["list_scans", "pair_scans", "read_label_array", "read_probabilities",
+           "write_probabilities"]
 
 _FLOAT_DTYPES = (np.float16, np.float32, np.float64)
 
@@ -93,6 +94,32 @@ def read_probabilities(
     if is_logits:
         return softmax(array, axis=0)
     return array
+
+
+def read_label_array(path: PathLike) -> np.ndarray:
+    """Read an integer ``(X, Y, Z)`` label volume saved as ``.npy`` (any integer dtype).
+
+    A malformed file (empty, truncated, not numpy, a header claiming more data than the file
+    holds) or an array of another shape or dtype is a ``ValueError`` naming the file.
+
+    Examples
+    --------
+    >>> import os, tempfile
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = os.path.join(folder, "000000.npy")
+    ...     np.save(path, np.zeros((2, 1, 1), dtype=np.uint8))
+    ...     read_label_array(path).shape
+    (2, 1, 1)
+    """
+    file_path = Path(path)
+    with reading(file_path):
+        labels = np.load(file_path, allow_pickle=False)
+    if labels.ndim != 3 or not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(
+            f"{file_path}: expected an integer (X, Y, Z) label array, got {labels.dtype} of "
+            f"shape {labels.shape}"
+        )
+    return labels
 
 
 def write_probabilities(path: PathLike, probs: np.ndarray, *, compressed: bool = False) -> None:
