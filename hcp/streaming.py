@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable, Iterable, Iterator
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -49,10 +49,35 @@ from hcp.calibration import (
     lac_code_scores,
 )
 
-__all__ = ["PassTask", "ReadLog", "check_streaming_model", "fingerprint", "fit_stages",
-           "fit_streaming", "merge_partials", "run_pass_over_chunks"]
+__all__ = ["LabelRestrictable", "PassTask", "ReadLog", "check_streaming_model", "fingerprint",
+           "fit_stages", "fit_streaming", "merge_partials", "run_pass_over_chunks"]
 
 _CODE_BITS = N_CODES.bit_length() - 1  # a group's codes are its bins g * N_CODES + code
+
+
+@runtime_checkable
+class LabelRestrictable(Protocol):
+    """Chunks that can serve a pass with only the rows of some labels (a protocol).
+
+    A stage that reads only some classes' rows (HCP's geometric level: the rare classes) says
+    so with :meth:`hcp.calibration.CalibrationStage.label_mask`. For a pass that validates
+    nothing, :func:`run_pass_over_chunks` then iterates ``chunks.restrict_labels(mask)``
+    instead of ``chunks``: a re-iterable of the same ``(probabilities, labels)`` chunks
+    holding at least every row whose label is in ``mask`` (a ``(K,)`` bool array), in the
+    same order, and possibly fewer of the others. Voxel scans implement it
+    (:func:`hcp.occ.fit_stream` gathers fewer voxels); plain lists of chunks need not.
+
+    Examples
+    --------
+    >>> class Rows(list):
+    ...     def restrict_labels(self, mask):
+    ...         return Rows((p[mask[y]], y[mask[y]]) for p, y in self)
+    >>> isinstance(Rows(), LabelRestrictable), isinstance([], LabelRestrictable)
+    (True, False)
+    """
+
+    def restrict_labels(self, mask: np.ndarray) -> Iterable:
+        """The chunks cut to (at least) the rows labelled in ``mask``."""
 
 
 def _check_reiterable(chunks: Any, name: str) -> None:
@@ -438,7 +463,8 @@ def run_pass_over_chunks(task: PassTask, chunks: Iterable, *, start: int = 0,
                          log: ReadLog | None = None) -> dict | None:
     """One pass of ``task`` over re-iterable chunks (numbered from ``start``), partials merged
     (``None`` if none): :func:`fit_streaming`'s loop, for other runners too (example:
-    :func:`fit_stages`). Chunks with ``restrict_labels`` give unchecked passes their rows only.
+    :func:`fit_stages`). Chunks that are :class:`LabelRestrictable` give unchecked passes the
+    rows their stage reads only.
 
     With ``log``, a pass over the chunks as they are (not cut to some labels) fingerprints
     every chunk and refuses one that differs from the first pass's read (:class:`ReadLog`)."""
@@ -465,7 +491,7 @@ def _restricted(chunks: Iterable, task: PassTask) -> Iterable:
     """The chunks of a pass that validates nothing, cut to the rows its stage needs, when the
     chunks can do that cheaply (``hcp.occ.fit_stream``'s scans gather fewer voxels)."""
     mask = task.stage.label_mask()
-    if task.check or mask is None or not hasattr(chunks, "restrict_labels"):
+    if task.check or mask is None or not isinstance(chunks, LabelRestrictable):
         return chunks
     return chunks.restrict_labels(mask)
 

@@ -300,3 +300,28 @@ def test_fingerprint_tells_a_shifted_or_edited_large_array_from_a_re_read():
     for other in (np.roll(volume, 1, axis=3), edited, volume[:, :-1]):
         assert fingerprint(other) != fingerprint(volume)
     assert fingerprint(np.roll(labels, 1)) != fingerprint(labels)
+
+
+def test_label_restrictable_chunks_serve_the_unchecked_passes_of_a_stage_that_reads_few():
+    """The LabelRestrictable protocol: HCP's geometric stage reads the rare classes' rows only,
+    so its later passes iterate chunks.restrict_labels(mask); the model is the same."""
+    from hcp.streaming import LabelRestrictable
+
+    class Restrictable(list):
+        masks: list = []
+
+        def restrict_labels(self, mask):
+            Restrictable.masks.append(np.asarray(mask).copy())
+            return [(p[mask[y]], y[mask[y]]) for p, y in self]
+
+    rng = np.random.default_rng(17)
+    y = rng.choice(4, size=6000, p=[0.7, 0.2, 0.06, 0.04])
+    P = rng.dirichlet(np.ones(4), size=6000) * 0.5
+    P[np.arange(6000), y] += 0.5
+    chunks = Restrictable([(P[i:i + 1500], y[i:i + 1500]) for i in range(0, 6000, 1500)])
+    assert isinstance(chunks, LabelRestrictable) and not isinstance([], LabelRestrictable)
+    make = lambda: HierarchicalConformalClassifier(alpha=0.1, rare_classes=[3],  # noqa: E731
+                                                   occupied_alpha=0.1)
+    streamed = fit_streaming(make(), chunks, max_candidates=50)
+    assert streamed.to_json() == make().fit(P, y).to_json()
+    assert Restrictable.masks and all(mask.shape == (4,) for mask in Restrictable.masks)

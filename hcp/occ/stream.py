@@ -103,7 +103,8 @@ class _ScanRows:
         self.start, self.prints, self.whole = start, prints, whole
 
     def restrict_labels(self, mask: np.ndarray) -> _ScanRows:
-        """The same scans, yielding only the voxels whose label is in ``mask``."""
+        """The same scans, yielding only the voxels whose label is in ``mask`` (the
+        :class:`hcp.streaming.LabelRestrictable` protocol)."""
         return _ScanRows(self.scans, self.logits, self.ignore_index, np.flatnonzero(mask),
                          self.groups, self.log, start=self.start, buffer=self.buffer,
                          prints=self.prints, whole=self.whole)
