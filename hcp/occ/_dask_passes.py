@@ -1,6 +1,6 @@
 """The passes of :func:`hcp.occ.distributed.fit_dask` as Dask computations.
 
-A pass applies one :class:`hcp.streaming.PassTask` to every block of the data where it lives
+A pass applies one :class:`hcp.selection.PassTask` to every block of the data where it lives
 and sums the partial results in a tree of Dask tasks; only the partials travel. Two kinds of
 block: a few consecutive scans (:class:`ScanPasses`: the worker loads them and runs
 :func:`hcp.occ.stream.run_scan_pass`, the pass :func:`hcp.occ.fit_stream` runs in one process)
@@ -22,7 +22,8 @@ import numpy as np
 
 from hcp.occ.grid import PlaneBuffer
 from hcp.occ.stream import LazyScans, run_scan_pass
-from hcp.streaming import PassTask, ReadLog, merge_partials
+from hcp.selection import PassTask, merge_partials
+from hcp.streaming import ReadLog
 
 __all__ = ["FAN_IN", "TASKS_PER_THREAD", "RowPasses", "ScanPasses", "block_rows",
            "check_workers", "row_blocks", "scans_per_task", "scheduler", "tree_sum"]

@@ -26,8 +26,8 @@ from hcp.occ.grid import (
     rows_to_grid,
 )
 from hcp.occ.sets import pack_sets
+from hcp.selection import PassTask
 from hcp.streaming import (
-    PassTask,
     ReadLog,
     fingerprint,
     fit_streaming,
@@ -312,7 +312,7 @@ def run_scan_pass(task: PassTask, scans: Iterable, *, start: int = 0, logits: bo
     stage's voxels) and the pass's partial results are merged
     (:func:`hcp.streaming.run_pass_over_chunks`). A distributed runner calls this on each
     worker's share of the scans (:func:`hcp.occ.distributed.fit_dask`) and merges the
-    results with :func:`hcp.streaming.merge_partials`; messages number the scans from
+    results with :func:`hcp.selection.merge_partials`; messages number the scans from
     ``start``, and ``buffer`` is memory reused from one call to the next.
 
     ``groups`` (the flat ``(X*Y*Z,)`` group of every voxel) and ``group_values`` (their sorted
