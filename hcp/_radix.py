@@ -6,24 +6,21 @@ from __future__ import annotations
 
 import numpy as np
 
+from hcp._sets import ordered_keys, values_of_keys
+
 __all__: list[str] = []
 
-_SIGN = np.uint64(1 << 63)
 _DIGIT_BITS = 16
 _DIGITS = 1 << _DIGIT_BITS
 
 
 def _keys(scores: np.ndarray) -> np.ndarray:
     """Order-preserving uint64 keys of float64 scores (-0.0 is read as +0.0)."""
-    bits = np.ascontiguousarray(scores + 0.0, dtype=np.float64).view(np.uint64)
-    negative = (bits & _SIGN) != 0
-    return np.where(negative, ~bits, bits | _SIGN)
+    return ordered_keys(np.ascontiguousarray(scores + 0.0, dtype=np.float64))
 
 
 def _value(key: int) -> float:
-    key = np.uint64(key)
-    bits = key ^ _SIGN if key & _SIGN else ~key
-    return float(np.array([bits], dtype=np.uint64).view(np.float64)[0])
+    return float(values_of_keys(np.array([key], dtype=np.uint64), np.dtype(np.float64))[0])
 
 
 class _RadixSelection:

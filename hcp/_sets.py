@@ -16,23 +16,26 @@ from typing import Any
 
 import numpy as np
 
+from hcp._validation import BLOCK_ROWS
+
 _UNSIGNED = {2: np.uint16, 4: np.uint32, 8: np.uint64}
 
 
-def _ordered_keys(values: np.ndarray) -> np.ndarray:
+def ordered_keys(values: np.ndarray) -> np.ndarray:
     """Unsigned integers in the order of the (non-NaN) float values: -inf < ... < -0 < +0 < ...
-    < +inf map to consecutive keys."""
+    < +inf map to consecutive keys (the package's one order-preserving float key: the LAC
+    floors' bisection and the streaming radix selection use it)."""
     unsigned = _UNSIGNED[values.dtype.itemsize]
     bits = values.view(unsigned)
     sign = unsigned(1) << unsigned(8 * values.dtype.itemsize - 1)
-    return np.where((bits & sign) != 0, ~bits, bits | sign).astype(unsigned)
+    return np.where((bits & sign) != 0, ~bits, bits | sign).astype(unsigned, copy=False)
 
 
-def _values_of_keys(keys: np.ndarray, dtype: np.dtype) -> np.ndarray:
-    """Inverse of :func:`_ordered_keys`."""
+def values_of_keys(keys: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """Inverse of :func:`ordered_keys`."""
     unsigned = keys.dtype.type
     sign = unsigned(1) << unsigned(8 * dtype.itemsize - 1)
-    bits = np.where((keys & sign) != 0, keys ^ sign, ~keys).astype(unsigned)
+    bits = np.where((keys & sign) != 0, keys ^ sign, ~keys).astype(unsigned, copy=False)
     return bits.view(dtype)
 
 
@@ -66,7 +69,7 @@ def lac_floors(thresholds: Any, dtype: Any) -> np.ndarray:
         index = int(np.flatnonzero(np.isnan(t))[0])
         raise ValueError(f"thresholds: NaN at index {index}")
     infinities = np.array([-np.inf, np.inf], dtype=dtype)
-    low_key, high_key = _ordered_keys(infinities)
+    low_key, high_key = ordered_keys(infinities)
     # Invariant: the answer lies in [low, high] and ``high`` passes (or nothing passes at all,
     # in which case ``high`` stays at +inf). Keys of NaN lie outside [-inf, +inf]: never probed.
     low = np.full(t.shape, low_key)
@@ -77,10 +80,10 @@ def lac_floors(thresholds: Any, dtype: Any) -> np.ndarray:
         if not open_.any():
             break
         middle = low + (high - low) // low.dtype.type(2)
-        passes = _passes(_values_of_keys(middle, dtype), t)
+        passes = _passes(values_of_keys(middle, dtype), t)
         high = np.where(open_ & passes, middle, high)
         low = np.where(open_ & ~passes, middle + one, low)
-    return _values_of_keys(high, dtype)
+    return values_of_keys(high, dtype)
 
 
 def lac_probability_floor(threshold: float, dtype: Any) -> np.floating:
@@ -113,7 +116,7 @@ class FloorComparison:
     [[True, True], [True, False]]
     """
 
-    def __init__(self, floors: np.ndarray, block_rows: int = 16384):
+    def __init__(self, floors: np.ndarray, block_rows: int = BLOCK_ROWS):
         self.floors = np.asarray(floors)
         self.row = self.floors[None, :]
         self.block_rows = block_rows
@@ -147,7 +150,7 @@ class RowFill:
     [[True, False, False], [True, False, False]]
     """
 
-    def __init__(self, pattern: np.ndarray, block_rows: int = 16384):
+    def __init__(self, pattern: np.ndarray, block_rows: int = BLOCK_ROWS):
         self.pattern = np.asarray(pattern, dtype=bool)
         self.block_rows = block_rows
         self._tiled: np.ndarray | None = None

@@ -22,29 +22,32 @@ def _first_index(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask)[0])
 
 
-#: The most rows one BLAS matrix-vector product gets. OpenBLAS runs larger products on
-#: several threads, and waking them costs milliseconds per call (measured: 8 ms for 80,000 x 20
-#: float32 rows on an idle 2-core machine, 12 ms beside one busy process, against 0.2 ms on
-#: one thread), so row sums go through BLAS in blocks it runs on the calling thread.
-BLAS_BLOCK_ROWS = 16384
+#: Rows per block of the whole package's numpy work (validation, scoring, set building): a
+#: block of float32 rows of 20 classes (~1.3 MB) is still in cache when it is scored right
+#: after being checked, and it is also the most rows one BLAS matrix-vector product gets —
+#: OpenBLAS runs larger products on several threads, whose wake-up costs milliseconds per call
+#: on shared cores (benchmarks/bench_core.py), so row sums stay on the calling thread.
+BLOCK_ROWS = 16384
+#: The same block size, under the name hcp/hierarchical.py imports it by (until its rewrite).
+BLAS_BLOCK_ROWS = BLOCK_ROWS
 
 
 def _row_sums(array: np.ndarray) -> np.ndarray:
     """Row sums in one pass; NaN/inf anywhere in a row make its sum non-finite.
 
     float32/float64 use a BLAS matrix-vector product with a ones vector (several times faster
-    than ``sum(axis=1)`` on short rows), in blocks of :data:`BLAS_BLOCK_ROWS` rows; its
+    than ``sum(axis=1)`` on short rows), in blocks of :data:`BLOCK_ROWS` rows; its
     rounding error (~K·eps) is far below the tolerance.
     """
     if array.dtype == np.float16:
         return array.sum(axis=1, dtype=np.float32)
     ones = np.ones(array.shape[1], dtype=array.dtype)
-    if array.shape[0] <= BLAS_BLOCK_ROWS:
+    if array.shape[0] <= BLOCK_ROWS:
         return array @ ones
     sums = np.empty(array.shape[0], dtype=array.dtype)
-    for start in range(0, array.shape[0], BLAS_BLOCK_ROWS):
-        np.matmul(array[start : start + BLAS_BLOCK_ROWS], ones,
-                  out=sums[start : start + BLAS_BLOCK_ROWS])
+    for start in range(0, array.shape[0], BLOCK_ROWS):
+        np.matmul(array[start : start + BLOCK_ROWS], ones,
+                  out=sums[start : start + BLOCK_ROWS])
     return sums
 
 
@@ -56,7 +59,7 @@ def _float16_row_sums(bits: np.ndarray) -> np.ndarray:
     """Row sums (float32) of float16 rows given as their bit patterns.
 
     ``bits << 13`` read as float32 is the float16 value times 2^-112 exactly (subnormals
-    included); a BLAS product with a ones vector sums it, in blocks of :data:`BLAS_BLOCK_ROWS`
+    included); a BLAS product with a ones vector sums it, in blocks of :data:`BLOCK_ROWS`
     rows — several times faster than numpy's float16 reductions, which convert element by
     element. The sums are exact for non-negative finite rows; a row with a negative entry (the
     sign bit lands in the exponent) or a NaN or infinite one (exponent 31) sums to at least
@@ -65,15 +68,15 @@ def _float16_row_sums(bits: np.ndarray) -> np.ndarray:
     ones = np.ones(n_columns, dtype=np.float32)
     sums = np.empty(n_rows, dtype=np.float32)
     # one widened block, reused, in the rows' own layout (F for the class planes of a scan)
-    shape = (min(BLAS_BLOCK_ROWS, n_rows), n_columns)
+    shape = (min(BLOCK_ROWS, n_rows), n_columns)
     f_ordered = bits.flags.f_contiguous and not bits.flags.c_contiguous
     widened = np.empty(shape, dtype=np.uint32, order="F" if f_ordered else "C")
-    for start in range(0, n_rows, BLAS_BLOCK_ROWS):
-        block = bits[start : start + BLAS_BLOCK_ROWS]
+    for start in range(0, n_rows, BLOCK_ROWS):
+        block = bits[start : start + BLOCK_ROWS]
         work = widened[: block.shape[0]]
         work[...] = block  # a plain cast, then the shift in place
         work <<= 13
-        np.matmul(work.view(np.float32), ones, out=sums[start : start + BLAS_BLOCK_ROWS])
+        np.matmul(work.view(np.float32), ones, out=sums[start : start + BLOCK_ROWS])
     sums *= _FLOAT16_SCALE
     return sums
 
@@ -256,11 +259,6 @@ def check_probabilities(probabilities: Any, name: str = "probabilities") -> np.n
     array = as_probability_array(probabilities, name)
     check_probability_values(array, name)
     return array
-
-
-#: Rows per block when validating and processing in one pass (~1.3 MB of float32 x 20: the
-#: block is still in cache when it is scored right after being checked).
-BLOCK_ROWS = 16384
 
 
 def validated_blocks(

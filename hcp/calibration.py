@@ -33,7 +33,7 @@ from hcp.quantile import kth_smallest_by_group
 from hcp.scores import lac_scores
 
 __all__ = ["CalibrationStage", "check_streaming_model", "float16_codes", "group_counts",
-           "lac_code_scores", "run_stages"]
+           "lac_code_scores", "run_stages", "stage_rows"]
 
 #: Number of float16 bit patterns (codes of :meth:`CalibrationStage.code_rows`).
 N_CODES = 1 << 16

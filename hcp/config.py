@@ -14,8 +14,8 @@ Settings are per thread, as scikit-learn's are: :func:`set_config` changes the c
 settings, :func:`config_context` changes them inside a ``with`` block and restores them after
 it, even when the block raises. A new thread starts from the defaults.
 
-Examples
---------
+For example:
+
 >>> import hcp
 >>> hcp.get_config()["cpu_tensors"]
 'numpy'

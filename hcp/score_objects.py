@@ -25,8 +25,8 @@ the loader checks saved thresholds against).
 A model saves its score by name: a custom subclass with ``name = None`` can be fitted and
 used, and :meth:`hcp.SplitConformalClassifier.to_json` refuses it with a message that says so.
 
-Examples
---------
+For example:
+
 >>> import numpy as np
 >>> from hcp.score_objects import APS, label_score
 >>> P = np.array([[0.5, 0.3, 0.2]])

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from hcp._array_api import foreign_namespace, on_host, take_labels
-from hcp._validation import check_class_set, check_integer, check_real
+from hcp._validation import BLOCK_ROWS, check_class_set, check_integer, check_real
 
 __all__ = [
     "DEFAULT_EPSILON",
@@ -51,9 +51,6 @@ __all__ = [
 #: ε = 1 ranks by entropy alone. 1e-3 keeps both terms on comparable scales for softmax outputs:
 #: log(1/ε) ≈ 6.9 against an entropy of at most log K ≈ 3 for K = 20.
 DEFAULT_EPSILON = 1e-3
-
-_BLOCK_ROWS = 16384
-
 
 def _as_float64(probabilities: Any) -> np.ndarray:
     return np.asarray(probabilities).astype(np.float64, copy=False)
@@ -342,12 +339,12 @@ def _kl_scores(p: np.ndarray, background: np.ndarray,
     out = np.empty(p.shape[0], dtype=np.float64)
     # Row blocks keep the float64 copy and the logs in cache (2-3x faster than whole-array
     # passes); every row's arithmetic is the same whatever the block size or layout.
-    for start in range(0, p.shape[0], _BLOCK_ROWS):
-        block = p[start : start + _BLOCK_ROWS].astype(np.float64)
+    for start in range(0, p.shape[0], BLOCK_ROWS):
+        block = p[start : start + BLOCK_ROWS].astype(np.float64)
         plogp = np.zeros_like(block)
         np.log(block, out=plogp, where=block > 0)
         plogp *= block
-        out[start : start + _BLOCK_ROWS] = row_sum(plogp) + log_inverse_epsilon * row_sum(
+        out[start : start + BLOCK_ROWS] = row_sum(plogp) + log_inverse_epsilon * row_sum(
             block, background
         )
     return out
