@@ -21,14 +21,19 @@ itself (:func:`score_uniforms`), so they keep both properties too.
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from hcp._array_api import foreign_namespace, on_host, take_labels
-from hcp._validation import BLOCK_ROWS, check_class_set, check_integer, check_real
+from hcp._validation import (
+    BLOCK_ROWS,
+    check_class_set,
+    check_integer,
+    check_random_state,
+    check_real,
+)
 
 __all__ = [
     "DEFAULT_EPSILON",
@@ -146,16 +151,10 @@ def _mix(z: np.ndarray) -> np.ndarray:
 
 
 def _score_key(random_state: Any) -> np.uint64:
-    if random_state is None:
+    key = check_random_state(random_state)
+    if key is None:
         return np.uint64(0)
-    if isinstance(random_state, bool) or not isinstance(random_state, numbers.Integral):
-        raise TypeError(
-            "random_state: expected None or a non-negative integer (the uniforms are a function "
-            f"of the row and this key, so a Generator cannot be used), got {random_state!r}"
-        )
-    if random_state < 0:
-        raise ValueError(f"random_state: must be >= 0, got {random_state}")
-    return np.random.SeedSequence(int(random_state)).generate_state(1, np.uint64)[0]
+    return np.random.SeedSequence(key).generate_state(1, np.uint64)[0]
 
 
 def score_uniforms(probabilities: Any, random_state: int | None = None) -> np.ndarray:
