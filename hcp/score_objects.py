@@ -141,7 +141,22 @@ class LabelScore:
         return hash((type(self), tuple(sorted(self.params.items(), key=lambda kv: kv[0]))))
 
 
-class LAC(LabelScore):
+class _ScoreFunction(LabelScore):
+    """A built-in score: one function of :mod:`hcp.scores` (labels → ``(n,)``, none →
+    ``(n, K)``), which dispatches on the input's namespace."""
+
+    any_namespace = True
+    #: ``function(probabilities, labels=None, **params)``
+    function: ClassVar[Callable[..., Any]]
+
+    def all_label_scores(self, probabilities):
+        return type(self).function(probabilities, **self.params)
+
+    def true_label_scores(self, probabilities, labels):
+        return type(self).function(probabilities, labels, **self.params)
+
+
+class LAC(_ScoreFunction):
     """LAC / THR score ``1 - p_y`` (:func:`hcp.scores.lac_scores`). Its sets are one
     comparison ``p >= floor(t)`` in the input dtype (:func:`hcp._sets.lac_floors`), the same
     sets as in float64, and its float16 scores have codes (streaming selects in one pass).
@@ -154,13 +169,7 @@ class LAC(LabelScore):
     """
 
     name = "lac"
-    any_namespace = True
-
-    def all_label_scores(self, probabilities):
-        return lac_scores(probabilities)
-
-    def true_label_scores(self, probabilities, labels):
-        return lac_scores(probabilities, labels)
+    function = staticmethod(lac_scores)
 
     def floors(self, thresholds, dtype):
         return lac_floors(np.atleast_1d(np.asarray(thresholds, dtype=np.float64)), dtype)
@@ -178,46 +187,28 @@ class LAC(LabelScore):
         return float16_codes(probabilities, labels)
 
 
-class APS(LabelScore):
+class APS(_ScoreFunction):
     """APS score (:func:`hcp.scores.aps_scores`); ``randomized``, ``random_state``."""
 
     name = "aps"
-    any_namespace = True
     accepted_params = frozenset({"randomized", "random_state"})
-
-    def all_label_scores(self, probabilities):
-        return aps_scores(probabilities, **self.params)
-
-    def true_label_scores(self, probabilities, labels):
-        return aps_scores(probabilities, labels, **self.params)
+    function = staticmethod(aps_scores)
 
 
-class RAPS(LabelScore):
+class RAPS(_ScoreFunction):
     """RAPS score (:func:`hcp.scores.raps_scores`); ``randomized``, ``random_state``,
     ``penalty``, ``k_reg``."""
 
     name = "raps"
-    any_namespace = True
     accepted_params = frozenset({"randomized", "random_state", "penalty", "k_reg"})
-
-    def all_label_scores(self, probabilities):
-        return raps_scores(probabilities, **self.params)
-
-    def true_label_scores(self, probabilities, labels):
-        return raps_scores(probabilities, labels, **self.params)
+    function = staticmethod(raps_scores)
 
 
-class TopK(LabelScore):
+class TopK(_ScoreFunction):
     """Top-k score: the 1-based rank of the label (:func:`hcp.scores.topk_scores`)."""
 
     name = "topk"
-    any_namespace = True
-
-    def all_label_scores(self, probabilities):
-        return topk_scores(probabilities)
-
-    def true_label_scores(self, probabilities, labels):
-        return topk_scores(probabilities, labels)
+    function = staticmethod(topk_scores)
 
 
 #: The built-in label scores by name, in the order of :data:`hcp.scores.LABEL_SCORES`.
