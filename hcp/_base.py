@@ -42,7 +42,7 @@ from hcp._validation import (
     map_labels,
     validated_blocks,
 )
-from hcp.calibration import run_stages
+from hcp.calibration import CalibrationPlan, run_stages
 from hcp.quantile import coverage_lower_bounds
 
 
@@ -154,11 +154,19 @@ class ConformalClassifierMixin(BaseEstimator):
         probabilities, labels = self._calibration_rows(raw, y, name)
         n_rows, n_classes = (int(n) for n in probabilities.shape)
         check_calibration_rows(n_rows, name)
-        self._start_fit(n_classes)
-        self.n_calibration_ = n_rows
-        run_stages(self._stages(n_classes), probabilities, labels, name)
-        self._clear_groups()
+        plan = self.calibration_plan(n_classes)
+        plan.set_rows(n_rows)
+        run_stages(plan, probabilities, labels, name)
+        plan.done()
         return self
+
+    def calibration_plan(self, n_classes: int,
+                         group_values: np.ndarray | None = None) -> CalibrationPlan:
+        """The calibration ``fit``, ``fit_streaming`` and ``fit_dask`` run
+        (:class:`hcp.calibration.CalibrationPlan`): making it checks the parameters and resets
+        the learned state for data of ``n_classes`` classes (and sorted Mondrian
+        ``group_values``, whose rows' labels are then ``label + K * position`` codes)."""
+        return CalibrationPlan(self, n_classes, group_values)
 
     def _calibration_rows(self, raw: Any, y: Any, name: str) -> tuple[Any, Any]:
         """The probabilities (values checked later, block by block) and label indices of
@@ -196,22 +204,25 @@ class ConformalClassifierMixin(BaseEstimator):
         n_rows, n_classes = probabilities.shape
         labels = self._label_indices(y, n_classes, n_rows)
         values, positions = np.unique(check_groups(groups, n_rows), return_inverse=True)
-        self._start_fit(n_classes)
-        self.n_calibration_ = int(n_rows)
-        self.group_values_ = values
-        stages = [GroupedStage(stage, n_classes, values.shape[0], self._finish_groups)
-                  for stage in self._stages(n_classes)]
+        plan = self.calibration_plan(n_classes, values)
+        plan.set_rows(n_rows)
         codes = group_codes(labels, positions.reshape(-1), n_classes)
-        run_stages(stages, probabilities, codes, name)
-        return self
+        run_stages(plan, probabilities, codes, name)
+        return plan.done()
 
-    def _finish_groups(self, thresholds: np.ndarray, counts: np.ndarray,
-                       fallback: np.ndarray) -> None:
-        """Store the (own group, user group) thresholds, counts and fallback mask."""
-        self.group_thresholds_ = thresholds
-        self.group_counts_ = counts
-        self.group_fallback_ = fallback
+    def _grouped_stages(self, n_classes: int, n_user_groups: int):
+        """The calibration stages with groups: each stage behind :class:`GroupedStage`; the
+        stages read ``label + K * group position`` codes."""
+        return [GroupedStage(stage, n_classes, n_user_groups, self._group_attributes)
+                for stage in self._stages(n_classes)]
+
+    def _group_attributes(self, thresholds: np.ndarray, counts: np.ndarray,
+                          fallback: np.ndarray) -> dict[str, Any]:
+        """The (own group, user group) thresholds, counts and fallback mask (and one warning
+        naming the cells that fell back)."""
         warn_fallback(type(self).__name__, fallback, counts, self.group_values_)
+        return {"group_thresholds_": thresholds, "group_counts_": counts,
+                "group_fallback_": fallback}
 
     def _check_groups_at_predict(self, groups: Any) -> bool:
         """Whether this call uses groups (and that it agrees with how the model was fitted)."""

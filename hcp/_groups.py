@@ -142,9 +142,9 @@ class GroupedStage(CalibrationStage):
         cell_counts, pooled_counts = self._cells(np.asarray(counts, dtype=np.int64))
         ranks = self._cells(self.ranks(counts, tally))[0]
         fallback = (ranks > cell_counts) & (ranks > 0)
-        self.base.finish(pooled_thresholds, pooled_counts, tally)
+        pooled = self.base.finish(pooled_thresholds, pooled_counts, tally) or {}
         used = np.where(fallback, pooled_thresholds[:, None], cell_thresholds)
-        self.finish_groups(used, cell_counts.copy(), fallback)
+        return {**pooled, **self.finish_groups(used, cell_counts.copy(), fallback)}
 
 
 def warn_fallback(estimator: str, fallback: np.ndarray, counts: np.ndarray,

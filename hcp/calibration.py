@@ -32,8 +32,8 @@ from hcp._validation import validated_blocks
 from hcp.quantile import kth_smallest_by_group
 from hcp.scores import lac_scores
 
-__all__ = ["CalibrationStage", "check_streaming_model", "float16_codes", "group_counts",
-           "lac_code_scores", "run_stages", "stage_rows"]
+__all__ = ["CalibrationPlan", "CalibrationStage", "check_streaming_model", "float16_codes",
+           "group_counts", "lac_code_scores", "run_stages", "stage_rows"]
 
 #: Number of float16 bit patterns (codes of :meth:`CalibrationStage.code_rows`).
 N_CODES = 1 << 16
@@ -89,13 +89,16 @@ class CalibrationStage(ABC):
 
     @abstractmethod
     def ranks(self, counts: np.ndarray, tally: np.ndarray | None) -> np.ndarray:
-        """1-based rank per group (0 = do not select, > count = ``+inf``)."""
+        """1-based rank per group (0 = do not select, > count = ``+inf``), a function of its
+        arguments: it sets nothing, so a runner may ask again."""
 
     @abstractmethod
     def finish(
         self, thresholds: np.ndarray, counts: np.ndarray, tally: np.ndarray | None
-    ) -> None:
-        """Store the fitted attributes from the selected thresholds."""
+    ) -> dict[str, Any] | None:
+        """The fitted attributes the selected thresholds give, ``{name: value}``, which the
+        plan (:class:`CalibrationPlan`) stores on the estimator. (A stage that stores its
+        attributes itself returns ``None``; the built-in HCP stages still do.)"""
 
 
 def group_counts(groups: Any, n_rows: int, n_groups: int) -> np.ndarray:
@@ -185,8 +188,85 @@ def stage_rows(stage: CalibrationStage, probabilities: Any, labels: Any):
     return stage.score_rows(to_numpy(probabilities), to_numpy(labels))
 
 
-def run_stages(stages, probabilities: Any, labels: Any, name: str = "X") -> None:
-    """Run an estimator's calibration stages on rows held in memory.
+class CalibrationPlan:
+    """An estimator's calibration, which every runner executes the same way.
+
+    ``fit`` (rows in memory, :func:`run_stages`), :func:`hcp.streaming.fit_streaming` and
+    :func:`hcp.occ.fit_stream` (passes over chunks or scans) and
+    :func:`hcp.occ.distributed.fit_dask` (passes on Dask workers) all run the plan of
+    ``model.calibration_plan(n_classes, group_values)``, so they fit the same model:
+
+    1. making the plan checks the parameters and resets the learned state;
+    2. iterating it gives the stages in order (:class:`CalibrationStage`: scores and a group
+       per row, the ranks wanted per group); the runner selects each stage's k-th smallest
+       score per group, exactly, and gives the thresholds, the group counts and the tally to
+       :meth:`record`, which stores the attributes the stage's ``finish`` returns — before it
+       asks for the next stage, which may be built from them (HCP's semantic level reads the
+       geometric thresholds);
+    3. :meth:`set_rows` stores the number of calibration rows once the runner knows it, and
+       :meth:`done` closes the fit.
+
+    With ``group_values`` (Mondrian groups, sorted), the rows' labels are
+    ``label + K * position`` codes and every stage is split by group.
+
+    Examples
+    --------
+    A runner of its own: the rows in memory, every stage's thresholds by
+    :func:`hcp.quantile.kth_smallest_by_group`.
+
+    >>> import numpy as np, hcp
+    >>> from hcp.quantile import kth_smallest_by_group
+    >>> P = np.random.default_rng(0).dirichlet(np.ones(3), 500); y = P.argmax(1)
+    >>> model = hcp.ClassConditionalConformalClassifier(alpha=0.1)
+    >>> plan = model.calibration_plan(3)
+    >>> plan.set_rows(500)
+    >>> for stage in plan:
+    ...     scores, groups, tally = stage.score_rows(P, y)
+    ...     counts = np.bincount(groups, minlength=stage.n_groups)
+    ...     ranks = stage.ranks(counts, tally)
+    ...     plan.record(stage, kth_smallest_by_group(scores, groups, ranks, stage.n_groups),
+    ...                 counts, tally)
+    >>> plan.done().thresholds_.tolist() == (
+    ...     hcp.ClassConditionalConformalClassifier(alpha=0.1).fit(P, y).thresholds_.tolist())
+    True
+    """
+
+    def __init__(self, model: Any, n_classes: int, group_values: np.ndarray | None = None):
+        if group_values is not None and not getattr(model, "_supports_groups", False):
+            raise ValueError(f"groups: {type(model).__name__} does not calibrate by groups")
+        self.model, self.n_classes, self.group_values = model, int(n_classes), group_values
+        model._start_fit(self.n_classes)
+        if group_values is None:
+            self._stages = model._stages(self.n_classes)
+        else:
+            model.group_values_ = group_values
+            self._stages = model._grouped_stages(self.n_classes, int(group_values.shape[0]))
+
+    def __iter__(self):
+        return iter(self._stages)
+
+    def record(self, stage: CalibrationStage, thresholds: np.ndarray, counts: np.ndarray,
+               tally: np.ndarray | None) -> None:
+        """Store what ``stage.finish(thresholds, counts, tally)`` returns on the estimator."""
+        fitted = stage.finish(thresholds, counts, tally)
+        for name, value in (fitted or {}).items():
+            setattr(self.model, name, value)
+
+    def set_rows(self, n_rows: int) -> None:
+        """Store the number of calibration rows (``n_calibration_``)."""
+        self.model.n_calibration_ = int(n_rows)
+
+    def done(self) -> Any:
+        """Close the fit (a model fitted without groups has no group attributes); returns
+        the estimator."""
+        if self.group_values is None and hasattr(self.model, "_clear_groups"):
+            self.model._clear_groups()
+        return self.model
+
+
+def run_stages(plan: Any, probabilities: Any, labels: Any, name: str = "X") -> None:
+    """Run a calibration plan (:class:`CalibrationPlan`, or any iterable of stages with a
+    ``record`` method) on rows held in memory.
 
     numpy rows are scored in cache-sized blocks; during the first stage each block's values
     are validated just before it is scored, so checking costs no extra pass over memory. An
@@ -197,7 +277,7 @@ def run_stages(stages, probabilities: Any, labels: Any, name: str = "X") -> None
     path's float64 values.
     """
     device = foreign_namespace(probabilities) is not None
-    for index, stage in enumerate(stages):
+    for index, stage in enumerate(plan):
         if device:
             blocks: Any = [(slice(None), probabilities)]
         elif index == 0:
@@ -220,7 +300,7 @@ def run_stages(stages, probabilities: Any, labels: Any, name: str = "X") -> None
                 to_numpy(labels))
         ranks = stage.ranks(counts, tally)
         thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups, counts)
-        stage.finish(thresholds, counts, tally)
+        plan.record(stage, thresholds, counts, tally)
 
 
 def check_streaming_model(model: Any, max_candidates: int) -> None:

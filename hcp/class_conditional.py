@@ -42,8 +42,7 @@ class _PerClassStage(CalibrationStage):
         return conformal_ranks(counts, self.alphas)
 
     def finish(self, thresholds, counts, tally):
-        self.model.thresholds_ = thresholds
-        self.model.class_counts_ = counts
+        return {"thresholds_": thresholds, "class_counts_": counts}
 
 
 @register

@@ -147,13 +147,13 @@ class _ScoreFunction(LabelScore):
 
     any_namespace = True
     #: ``function(probabilities, labels=None, **params)``
-    function: ClassVar[Callable[..., Any]]
+    _function: ClassVar[Callable[..., Any]]
 
     def all_label_scores(self, probabilities):
-        return type(self).function(probabilities, **self.params)
+        return type(self)._function(probabilities, **self.params)
 
     def true_label_scores(self, probabilities, labels):
-        return type(self).function(probabilities, labels, **self.params)
+        return type(self)._function(probabilities, labels, **self.params)
 
 
 class LAC(_ScoreFunction):
@@ -169,7 +169,7 @@ class LAC(_ScoreFunction):
     """
 
     name = "lac"
-    function = staticmethod(lac_scores)
+    _function = staticmethod(lac_scores)
 
     def floors(self, thresholds, dtype):
         return lac_floors(np.atleast_1d(np.asarray(thresholds, dtype=np.float64)), dtype)
@@ -192,7 +192,7 @@ class APS(_ScoreFunction):
 
     name = "aps"
     accepted_params = frozenset({"randomized", "random_state"})
-    function = staticmethod(aps_scores)
+    _function = staticmethod(aps_scores)
 
 
 class RAPS(_ScoreFunction):
@@ -201,14 +201,14 @@ class RAPS(_ScoreFunction):
 
     name = "raps"
     accepted_params = frozenset({"randomized", "random_state", "penalty", "k_reg"})
-    function = staticmethod(raps_scores)
+    _function = staticmethod(raps_scores)
 
 
 class TopK(_ScoreFunction):
     """Top-k score: the 1-based rank of the label (:func:`hcp.scores.topk_scores`)."""
 
     name = "topk"
-    function = staticmethod(topk_scores)
+    _function = staticmethod(topk_scores)
 
 
 #: The built-in label scores by name, in the order of :data:`hcp.scores.LABEL_SCORES`.

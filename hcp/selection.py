@@ -246,9 +246,11 @@ def _add_codes_to_histogram(histogram: np.ndarray, codes: np.ndarray) -> None:
 
 
 def run_stage(stage: CalibrationStage, run_pass: Callable[[PassTask], dict], n_classes: int,
-              check: bool, max_candidates: int) -> int:
-    """Run one stage exactly; ``run_pass(task)`` applies ``task`` to every chunk and returns
-    the merged partials. Returns the number of rows seen.
+              check: bool, max_candidates: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, int]:
+    """Select one stage's thresholds exactly; ``run_pass(task)`` applies ``task`` to every
+    chunk and returns the merged partials. Returns the thresholds, the group counts, the tally
+    (for :meth:`hcp.calibration.CalibrationPlan.record`) and the number of rows seen.
 
     One pass suffices when every row was coded or its score collected in the first pass;
     otherwise the radix selection runs on (its first digit comes from the first pass)."""
@@ -281,5 +283,4 @@ def run_stage(stage: CalibrationStage, run_pass: Callable[[PassTask], dict], n_c
             histogram = found["histogram"].reshape(n_groups, _DIGITS)
             selection.check_bucket_counts(histogram.sum(axis=1))
             selection.narrow(histogram)
-    stage.finish(selection.result, counts, tally)
-    return int(first["rows"])
+    return selection.result, counts, tally, int(first["rows"])

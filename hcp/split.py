@@ -34,8 +34,7 @@ class _MarginalStage(CalibrationStage):
         return np.array([conformal_rank(int(counts[0]), self.alpha)])
 
     def finish(self, thresholds, counts, tally):
-        self.model.threshold_ = float(thresholds[0])
-        self.model.alpha_ = self.alpha
+        return {"threshold_": float(thresholds[0]), "alpha_": self.alpha}
 
 
 @register
@@ -101,9 +100,9 @@ class SplitConformalClassifier(LabelScoreClassifier):
             fitted["alpha_"] = params.get("alpha") if isinstance(params, dict) else None
         return fitted
 
-    def _finish_groups(self, thresholds, counts, fallback):
+    def _group_attributes(self, thresholds, counts, fallback):
         """One threshold per group: ``(G,)`` arrays."""
-        super()._finish_groups(thresholds[0], counts[0], fallback[0])
+        return super()._group_attributes(thresholds[0], counts[0], fallback[0])
 
     def _check_params(self, n_classes: int) -> dict:
         self._score()

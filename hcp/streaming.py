@@ -83,8 +83,10 @@ def fit_stages(model: Any, n_classes: int, run_pass: Callable[[PassTask], dict],
     """Fit ``model`` exactly; ``run_pass(task)`` applies a :class:`hcp.selection.PassTask` to all
     chunks, merged.
 
-    With ``group_values`` (sorted), the chunks' labels are ``label + K * position`` codes and
-    every stage runs behind :class:`hcp._groups.GroupedStage`, as ``fit(..., groups=g)`` does.
+    It runs the model's calibration plan (``model.calibration_plan``,
+    :class:`hcp.calibration.CalibrationPlan`), as ``fit`` does. With ``group_values``
+    (sorted), the chunks' labels are ``label + K * position`` codes and the plan's stages are
+    split by group, as ``fit(..., groups=g)`` splits them.
 
     Examples
     --------
@@ -96,24 +98,15 @@ def fit_stages(model: Any, n_classes: int, run_pass: Callable[[PassTask], dict],
     >>> model.threshold_ == hcp.SplitConformalClassifier(alpha=0.1).fit(P, y).threshold_
     True
     """
-    from hcp._groups import GroupedStage
-
-    if group_values is not None and not getattr(model, "_supports_groups", False):
-        raise ValueError(f"groups: {type(model).__name__} does not calibrate by groups")
-    model._start_fit(n_classes)
-    stages = model._stages(n_classes)
-    if group_values is not None:
-        model.group_values_ = group_values
-        stages = [GroupedStage(stage, n_classes, group_values.shape[0], model._finish_groups)
-                  for stage in stages]
-    for index, stage in enumerate(stages):
-        rows = run_stage(stage, run_pass, n_classes, index == 0, max_candidates)
+    plan = model.calibration_plan(n_classes, group_values)
+    for index, stage in enumerate(plan):
+        thresholds, counts, tally, rows = run_stage(stage, run_pass, n_classes, index == 0,
+                                                    max_candidates)
         if index == 0:
             check_calibration_rows(rows, "chunks")
-            model.n_calibration_ = rows
-    if group_values is None and hasattr(model, "_clear_groups"):
-        model._clear_groups()
-    return model
+            plan.set_rows(rows)
+        plan.record(stage, thresholds, counts, tally)
+    return plan.done()
 
 
 def fit_streaming(model: Any, chunks: Iterable, *, max_candidates: int = 4_000_000,
