@@ -120,9 +120,33 @@ class ConformalClassifierMixin(BaseEstimator):
         fitted attributes they determine before any data is seen."""
         return {}
 
+    def check_params(self, n_classes: int) -> dict[str, Any]:
+        """Check every parameter for data of ``n_classes`` classes — the one check, run when
+        a fit starts and when a file is loaded — and return the fitted attributes the
+        parameters determine before any data is seen (e.g. CCCP's per-class ``alpha_``).
+
+        Examples
+        --------
+        >>> import hcp
+        >>> hcp.ClassConditionalConformalClassifier(alpha=0.2).check_params(3)["alpha_"].tolist()
+        [0.2, 0.2, 0.2]
+        """
+        return self._check_params(n_classes)
+
+    def check_saved_state(self, fitted: dict, derived: dict) -> None:
+        """Check the fitted attributes read from a file (``fitted``, completed in place with
+        their typed values) against each other and against what the parameters determine
+        (``derived``, from :meth:`check_params`); a problem is a ``ValueError`` naming the
+        field (see :mod:`hcp.persistence`)."""
+        self._check_fitted_state(fitted, derived)
+
+    def _check_fitted_state(self, fitted: dict, derived: dict) -> None:
+        """:meth:`check_saved_state` of an estimator (each defines its own)."""
+        raise NotImplementedError
+
     def _start_fit(self, n_classes: int) -> None:
         """Check the parameters and reset the learned state."""
-        derived = self._check_params(n_classes)
+        derived = self.check_params(n_classes)
         self.n_classes_ = n_classes
         self.classes_ = (
             np.arange(n_classes) if self.estimator is None else np.asarray(self.estimator.classes_)

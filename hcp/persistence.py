@@ -14,8 +14,12 @@ unattainable="keep"``, no fallback classes): an estimator class lists such defau
 ``_legacy_params`` and fills missing fitted arrays in ``_legacy_fitted``. HCP's per-scan gate
 (``occupied_risk`` and its certificate) is new in version 2 as well.
 
-A registered class that is not a classifier (:class:`hcp.ConformalRiskControl`) loads through
-its own ``_from_saved(params, fitted)``, which checks what it saved.
+The hooks a registered class offers (all public): ``saved_params()`` (the parameters a file
+holds), ``check_params(n_classes)`` (the checks ``fit`` runs, returning the fitted
+attributes the parameters determine) and ``check_saved_state(fitted, derived)`` (the fitted
+arrays against each other and the parameters). A registered class that is not a classifier
+(:class:`hcp.ConformalRiskControl`) loads through its own ``from_saved(params, fitted)``,
+which checks what it saved. Parameter names come from the constructor's signature.
 
 Arrays are stored as ``{"__ndarray__": [...], "dtype": "<f8"}``, non-finite floats as
 ``{"__float__": "inf"}`` and dicts with non-string keys as ``{"__items__": [[key, value], ...]}``.
@@ -306,7 +310,7 @@ def loads(text: str, estimator: Any = None, expected: type | None = None) -> Any
     if not isinstance(name, str) or name not in _REGISTRY:
         raise ValueError(f"class: unknown estimator class {name!r}")
     cls = _REGISTRY[name]
-    param_names = [p for p in cls._get_param_names() if p != "estimator"]
+    param_names = [p for p in _constructor_parameters(cls) if p != "estimator"]
     if version != FORMAT_VERSION:
         _upgrade(cls, payload, version)
     params = _decode(_object_fields(payload["params"], "params", param_names), "params")
@@ -315,10 +319,10 @@ def loads(text: str, estimator: Any = None, expected: type | None = None) -> Any
     fields = [a for a in cls._fitted_attributes if a in saved or a not in optional]
     fitted = _decode(_object_fields(payload["fitted"], "fitted", fields), "fitted")
     fitted.update({a: None for a in optional if a not in fitted})  # files from before
-    if hasattr(cls, "_from_saved"):  # not a classifier (hcp.risk.ConformalRiskControl)
+    if hasattr(cls, "from_saved"):  # not a classifier (hcp.risk.ConformalRiskControl)
         if estimator is not None:
             raise TypeError(f"estimator: a {name} has no base estimator (pass None)")
-        return cls._from_saved(params, fitted)
+        return cls.from_saved(params, fitted)
     model = cls(estimator=estimator, **params)
     try:
         n_classes = check_integer(fitted["n_classes_"], "fitted.n_classes_", low=2)
@@ -327,16 +331,26 @@ def loads(text: str, estimator: Any = None, expected: type | None = None) -> Any
     except TypeError as error:
         raise ValueError(str(error)) from None
     try:
-        derived = model._check_params(n_classes)
+        derived = model.check_params(n_classes)
     except (TypeError, ValueError) as error:
         raise ValueError(f"params: {error}") from None
     try:
-        model._check_fitted_state(fitted, derived)
+        model.check_saved_state(fitted, derived)
     except TypeError as error:
         raise ValueError(str(error)) from None
     for attribute, value in fitted.items():
         setattr(model, attribute, value)
     return model
+
+
+def _constructor_parameters(cls: type) -> list[str]:
+    """The names of ``cls``'s constructor parameters, sorted (as ``get_params`` lists them)."""
+    import inspect
+
+    init = getattr(cls, "__init__")  # noqa: B009 (the class's own, not an instance's)
+    return sorted(name for name, parameter in inspect.signature(init).parameters.items()
+                  if name != "self" and parameter.kind not in (parameter.VAR_POSITIONAL,
+                                                               parameter.VAR_KEYWORD))
 
 
 def _upgrade(cls: type, payload: dict, version: int) -> None:

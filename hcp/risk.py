@@ -716,9 +716,11 @@ class ConformalRiskControl(BaseEstimator):
         return persistence.loads(text, expected=cls)
 
     @classmethod
-    def _from_saved(cls, params: dict, fitted: dict) -> ConformalRiskControl:
-        """Loading: the parameters through the checks ``fit`` runs, the certificate through
-        the rule it satisfies (floats as saved, so within a relative 1e-12)."""
+    def from_saved(cls, params: dict, fitted: dict) -> ConformalRiskControl:
+        """The controller a file's decoded ``params`` and ``fitted`` objects describe (the
+        hook :mod:`hcp.persistence` loads it through): the parameters through the checks
+        ``fit`` runs, the certificate through the rule it satisfies (floats as saved, so within
+        a relative 1e-12)."""
         from hcp._validation import check_integer
 
         model = cls(**params)
