@@ -27,6 +27,15 @@ from hcp._array_api import (
     screened_at_most,
 )
 from hcp._base import ConformalClassifierMixin
+from hcp._groups import GROUP_ATTRIBUTES
+from hcp._hierarchical_groups import (
+    GROUP_EXTRA_ATTRIBUTES,
+    check_hcp_group_state,
+    group_guarantees,
+    group_occupied_builder,
+    group_set_builder,
+    grouped_stages,
+)
 from hcp._sets import FloorComparison, RowFill, lac_floors
 from hcp._validation import (
     BLAS_BLOCK_ROWS,
@@ -628,6 +637,17 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
     class that passes its threshold); occupied rows get ``{y not background : 1 - p_y <= q_s^y}``
     (fallback classes: their CCCP threshold), which may be empty ("occupied, class unknown").
 
+    Groups (Mondrian, ``fit(X, y, groups=g)``, e.g. range bands): both levels are calibrated
+    per (class, group) — each rare class's gate ``q_o^{y,g}`` on its rows in group ``g``, each
+    class's direct-rule threshold ``q^{y,g}`` on its rows in ``g`` through ``g``'s gate, the
+    fallbacks decided within ``g`` — so each group's fit is HCP without groups on the group's
+    rows and ``P(y in C(x) | Y = y, G = g) >= 1 - α_y`` holds per cell (docs/math.md, "HCP
+    with groups"). A cell with too few rows (for its gate level ``α_o^y`` or its CCCP rank at
+    ``α_y``) is predicted by the fit without groups, whose attributes the model keeps as its
+    own, and is named in ``group_fallback_`` and one warning. ``predict_set``,
+    ``predict_occupied`` and ``predict_node`` then take the rows' groups. Needs
+    ``rule="direct"`` and no ``occupied_risk``.
+
     Parameters
     ----------
     estimator : object with ``predict_proba`` or None
@@ -662,7 +682,7 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         gate on its path passes, and calibrated by the direct rule on that composite score
         (docs/math.md: an exact class-conditional guarantee per leaf; a rare leaf's rank is
         one higher per gate on its path that its rows fit). Needs ``rule="direct"`` when
-        some node below ``occupied`` is gated. HCP does not take ``groups`` yet.
+        some node below ``occupied`` is gated.
     occupied_risk : None, float, dict or array of length K
         A per-*scan* gate: the rare classes' gate thresholds are chosen by conformal risk
         control over calibration scans (:class:`hcp.ConformalRiskControl` on each scan's share
@@ -709,6 +729,26 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         threshold (NaN elsewhere).
     n_scans_ : int
         Calibration scans of the risk-controlled gate (0 without ``occupied_risk``).
+    group_values_ : (G,) int or None
+        With ``fit(..., groups=g)``: the sorted group values (``None`` without groups; so are
+        the attributes below). The attributes above are then those of the fit without groups.
+    group_counts_ : (K, G) int
+        Calibration rows per (class, group).
+    group_thresholds_ : (K, G) float
+        Per cell, the direct-rule threshold inside the group's gate (the pooled
+        ``semantic_thresholds_`` where the cell falls back; NaN for background classes).
+    group_occupied_thresholds_ : (K, G) float
+        Each group's gate thresholds ``q_o^{y,g}`` (NaN for non-rare classes).
+    group_gate_fallback_ : (K, G) bool
+        Rare-class cells with too few rows for ``α_o^y``: the group's gate uses the pooled
+        ``q_o^y`` (and in a tree the pooled node gates of ``y``).
+    group_fallback_ : (K, G) bool
+        Cells predicted by the fit without groups: too few rows for the class's CCCP rank at
+        ``α_y``, or a rare class whose gate cell falls back.
+    group_fitted_ : list of G dicts
+        Each group's own fitted state (the attributes of HCP fitted on the group's rows, with
+        the pooled gate in its fallen-back cells); its ``fallback_classes_`` etc. say which
+        classes the group calibrates without its gate.
     classes_, n_classes_, n_calibration_
 
     Examples
@@ -727,6 +767,13 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
     True
     >>> model.fallback_classes_.tolist()
     []
+    >>> bands = rng.integers(0, 2, size=3000)  # e.g. near / far
+    >>> by_band = HierarchicalConformalClassifier(alpha=0.2, rare_classes=[2],
+    ...                                           occupied_alpha=0.1).fit(P, y, groups=bands)
+    >>> by_band.group_occupied_thresholds_.shape, bool(by_band.group_fallback_.any())
+    ((3, 2), False)
+    >>> by_band.predict_set(P[:2], groups=bands[:2]).shape
+    (2, 3)
     """
 
     _fitted_attributes = (
@@ -735,12 +782,17 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         "rare_classes_", "is_rare_", "background_", "classes_", "n_classes_", "n_calibration_",
         "node_gate_thresholds_",
         "occupied_risk_", "gate_scan_risk_", "gate_scan_empirical_risk_", "n_scans_",
+        *GROUP_ATTRIBUTES, *GROUP_EXTRA_ATTRIBUTES,
     )
-    #: Fitted attributes a file may lack (written before trees): ``None`` then.
-    _optional_fitted_attributes = ("node_gate_thresholds_",)
+    #: Fitted attributes a file may lack (written before trees or groups): ``None`` then.
+    _optional_fitted_attributes = ("node_gate_thresholds_", *GROUP_ATTRIBUTES,
+                                   *GROUP_EXTRA_ATTRIBUTES)
+    _supports_groups = True
     node_gate_thresholds_: np.ndarray | None
     #: Per-scan gate curves given for the next fit (occupied_risk), consumed by it.
     _pending_gate_curves: dict | None = None
+    #: The group models of a fit with groups (rebuilt from group_fitted_ after loading).
+    _group_models: list | None = None
     #: What a file of an older format version means for parameters it does not hold.
     _legacy_params = {1: {"rule": "paper", "unattainable": "keep", "occupied_risk": None}}
 
@@ -958,10 +1010,15 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
             return np.full(rare.shape[0], check_alpha(value, name))
         return check_class_alpha(value, n_classes, name)[rare]
 
-    def _check_fitted_state(self, fitted: dict, derived: dict) -> None:
+    def _check_fitted_state(self, fitted: dict, derived: dict,
+                            gate_patched: np.ndarray | None = None) -> None:
         """Loading: every array's dtype, shape and legal values, and Algorithm 1's relations
         between them (masks from the parameters, plug-in α_o, Proposition 1, +inf thresholds
-        exactly where the conformal rank exceeds the count)."""
+        exactly where the conformal rank exceeds the count). ``gate_patched`` (a group's
+        state, :mod:`hcp._hierarchical_groups`): the rare classes whose gate threshold is the
+        pooled one, exempt from the count checks of their own gate."""
+        own_gate = np.ones(fitted["n_classes_"], dtype=bool) if gate_patched is None else (
+            ~np.asarray(gate_patched, dtype=bool))
         k = fitted["n_classes_"]
         masks = {}
         for name in ("background_", "is_rare_"):
@@ -981,7 +1038,7 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
                 "fitted.occupied_hits_/occupied_misses_: counts background rows or more rows "
                 f"than fitted.n_calibration_ = {fitted['n_calibration_']}"
             )
-        if (total[rare] == 0).any():
+        if (total[rare] == 0)[own_gate[rare]].any():
             raise ValueError("fitted.occupied_hits_: a rare class has no calibration rows")
         occupied_alpha = saved_array(fitted["occupied_alpha_"], "occupied_alpha_", "f", (k,),
                                      nan=True)
@@ -1002,8 +1059,10 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         if scan_gated:
             self._check_scan_gate_state(fitted, derived, gates, rare)
         else:
+            checked = rare[own_gate[rare]]
             check_infinite_where(
-                gates[rare], conformal_ranks(total[rare], occupied_alpha[rare]) > total[rare],
+                gates[checked],
+                conformal_ranks(total[checked], occupied_alpha[checked]) > total[checked],
                 "occupied_thresholds_ (rare classes in order)",
             )
             for name in ("occupied_risk_", "gate_scan_risk_", "gate_scan_empirical_risk_"):
@@ -1017,7 +1076,11 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
                    "fitted.background_")
         foreground = np.flatnonzero(~background)
         if self.rule == "direct":
-            ranks = conformal_ranks(total[foreground], alpha[foreground]) + is_rare[foreground]
+            bumps = is_rare.astype(np.int64)  # as _rank_bumps: one per gate fitted on y
+            if derived["gated_nodes_"].size:
+                bumps += (derived["tree_"].membership[derived["gated_nodes_"]]
+                          & is_rare[None, :]).sum(axis=0)
+            ranks = conformal_ranks(total[foreground], alpha[foreground]) + bumps[foreground]
             infinite = ranks > hits[foreground]
         else:
             a_s = semantic[foreground]
@@ -1070,6 +1133,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         if not scan_gated:
             fitted.update({name: derived[name] for name in (
                 "occupied_risk_", "gate_scan_risk_", "gate_scan_empirical_risk_", "n_scans_")})
+        if gate_patched is None:
+            check_hcp_group_state(self, fitted, derived)
 
     def _check_scan_gate_state(self, fitted: dict, derived: dict, gates: np.ndarray,
                                rare: np.ndarray) -> None:
@@ -1171,7 +1236,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         X : (n, K) probabilities if ``estimator`` is None, else the estimator's input.
         y : (n,) labels.
         groups : (n,) integers or None
-            Mondrian groups, as for SCP and CCCP: one calibration per (class, group).
+            Mondrian groups, as for SCP and CCCP: the gate and the direct rule calibrated per
+            (class, group), see the class doc; too-small cells use the fit without groups.
         scan_index : (n,) int, optional
             The scan of each row; with ``occupied_risk`` the rare classes' gate is chosen by
             conformal risk control over these scans (every distinct value is one scan).
@@ -1281,9 +1347,12 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         """What the fitted model promises, per class: ``{"voxel": [...], "scan": [...]}``.
 
         Voxel statements hold over exchangeable calibration and test voxels; scan statements
-        over exchangeable scans (:mod:`hcp.risk`).
+        over exchangeable scans (:mod:`hcp.risk`). Fitted with groups, the statements are per
+        (class, group), over voxels exchangeable within each cell.
         """
         self._check_fitted()
+        if getattr(self, "group_values_", None) is not None:  # Mondrian: per (class, group)
+            return {"voxel": group_guarantees(self), "scan": []}
         voxel, scan = [], []
         fallback = set(np.asarray(getattr(self, "fallback_classes_", [])).tolist())
         for y in np.flatnonzero(~self.background_).tolist():
@@ -1441,10 +1510,29 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
 
         return occupied
 
-    def predict_occupied(self, X: Any) -> np.ndarray:
-        """Geometric level: ``(n,)`` bool, True where some rare class passes its gate."""
+    def predict_occupied(self, X: Any, groups: Any = None) -> np.ndarray:
+        """Geometric level: ``(n,)`` bool, True where some rare class passes its gate
+        (with groups — required exactly when fitted with them — each row's group's gate)."""
         self._check_fitted()
+        if self._check_groups_at_predict(groups):
+            return self._map_groups(X, groups, occupied=True)
         return self._map_blocks(X, "_occupied_builder", None)
+
+    # -- groups (Mondrian): hcp._hierarchical_groups -----------------------------------
+    def _grouped_stages(self, n_classes: int, n_user_groups: int):
+        return grouped_stages(self, n_classes, n_user_groups, (
+            _GeometricStage, _NodeGateStage, _SemanticStage, _SizeStage), SIZE_MARGIN)
+
+    def _grouped_set_builder(self, dtype: np.dtype, position: int):
+        return group_set_builder(self, dtype, position)
+
+    def _grouped_occupied_builder(self, dtype: np.dtype, position: int):
+        return group_occupied_builder(self, dtype, position)
+
+    def _clear_groups(self) -> None:
+        for attribute in (*GROUP_ATTRIBUTES, *GROUP_EXTRA_ATTRIBUTES):
+            setattr(self, attribute, None)
+        self._group_models = None
 
     # -- semantic level ------------------------------------------------------------------
     def _gated_thresholds(self) -> np.ndarray:
