@@ -28,8 +28,6 @@ def _first_index(mask: np.ndarray) -> int:
 #: OpenBLAS runs larger products on several threads, whose wake-up costs milliseconds per call
 #: on shared cores (benchmarks/bench_core.py), so row sums stay on the calling thread.
 BLOCK_ROWS = 16384
-#: The same block size, under the name hcp/hierarchical.py imports it by (until its rewrite).
-BLAS_BLOCK_ROWS = BLOCK_ROWS
 
 
 def _row_sums(array: np.ndarray) -> np.ndarray:
