@@ -19,7 +19,6 @@ from hcp._array_api import (
     device_probabilities,
     foreign_namespace,
     from_numpy,
-    host_fallback,
     host_view,
     numpy_dtype,
     to_numpy,
@@ -50,8 +49,9 @@ class ConformalClassifierMixin(BaseEstimator):
     """Base of the conformal classifiers: validation, label mapping, ``predict``, persistence.
 
     Subclasses define ``_stages(n_classes)`` (their calibration, see :mod:`hcp.calibration`),
-    ``_set_builder(dtype)`` (returns a function ``(block, out=None)`` from a block of
-    probability rows to its sets, written into ``out`` when given)
+    ``_set_builder(dtype, xp=None, device=None)`` (returns a function ``(block, out=None)``
+    from a block of probability rows to its sets, written into ``out`` when given; with
+    ``xp``, a function of blocks of that namespace on ``device``)
     and ``_fitted_attributes``.
     """
 
@@ -88,21 +88,28 @@ class ConformalClassifierMixin(BaseEstimator):
             )
 
     def _map_blocks(self, X: Any, builder_name: str, width: int | None) -> Any:
-        """Apply a per-block function (built once per call) to validated row blocks."""
+        """Apply a per-block function (built once per call by ``builder_name(dtype, xp,
+        device)``) to validated row blocks: numpy rows (a CPU tensor read through numpy, see
+        :mod:`hcp.config`, gives its result as a tensor) or an Array API array on its device,
+        in blocks checked where they live."""
         self._check_fitted()
         raw, name = self._raw_probabilities(X)
         xp = foreign_namespace(raw)
-        if xp is not None:
-            host = host_view(raw)
-            if host is None:
-                return self._map_on_device(raw, name, builder_name, xp)
-            # a CPU tensor: the numpy path on its memory, the sets as a tensor (no copy)
-            return xp.asarray(self._map_blocks_on_host(host, name, builder_name, width))
-        return self._map_blocks_on_host(raw, name, builder_name, width)
-
-    def _map_blocks_on_host(self, raw: Any, name: str, builder_name: str,
-                            width: int | None) -> np.ndarray:
-        probabilities = as_probability_array(raw, name)
+        host = None if xp is None else host_view(raw)
+        if xp is not None and host is None:
+            probabilities = self._device_input(raw, name, xp)
+            device = device_of(probabilities)
+            build = getattr(self, builder_name)(numpy_dtype(xp, probabilities.dtype), xp, device)
+            n_rows, step = probabilities.shape[0], block_rows_for(device)
+            parts = []
+            for start in range(0, n_rows, step):
+                block = contiguous(probabilities[start : min(start + step, n_rows), :])
+                check_device_values(block, xp, name, offset=start)
+                parts.append(build(block))
+            if not parts:
+                return build(probabilities)
+            return parts[0] if len(parts) == 1 else xp.concat(parts, axis=0)
+        probabilities = as_probability_array(raw if host is None else host, name)
         check_n_classes(probabilities, self.n_classes_, name)
         build = getattr(self, builder_name)(probabilities.dtype)
         shape = (probabilities.shape[0],) if width is None else (probabilities.shape[0], width)
@@ -112,7 +119,8 @@ class ConformalClassifierMixin(BaseEstimator):
                 out[rows] = build(block)
             else:  # set builders write their block of sets in place
                 build(block, out[rows])
-        return out
+        # a CPU tensor: the numpy path on its memory, the result as a tensor (no copy)
+        return out if xp is None else xp.asarray(out)
 
     # -- fit / predict ---------------------------------------------------------------------
     def _check_params(self, n_classes: int) -> dict[str, Any]:
@@ -422,31 +430,6 @@ class ConformalClassifierMixin(BaseEstimator):
                 f"{self.n_classes_}"
             )
         return device_probabilities(raw, xp, name, check_values=False)
-
-    def _device_builder(self, builder_name: str, np_dtype: np.dtype, xp: Any, device: Any):
-        """Block function on device arrays: the estimator's own device version of
-        ``builder_name`` if it has one (``_set_builder_on_device`` …), else the numpy
-        builder through the host."""
-        own = getattr(self, f"{builder_name}_on_device", None)
-        if own is not None:
-            return own(np_dtype, xp, device)
-        return host_fallback(getattr(self, builder_name)(np_dtype), xp, device)
-
-    def _map_on_device(self, raw: Any, name: str, builder_name: str, xp: Any) -> Any:
-        probabilities = self._device_input(raw, name, xp)
-        device = device_of(probabilities)
-        build = self._device_builder(
-            builder_name, numpy_dtype(xp, probabilities.dtype), xp, device
-        )
-        n_rows, step = probabilities.shape[0], block_rows_for(device)
-        parts = []
-        for start in range(0, n_rows, step):
-            block = contiguous(probabilities[start : min(start + step, n_rows), :])
-            check_device_values(block, xp, name, offset=start)
-            parts.append(build(block))
-        if not parts:
-            return build(probabilities)
-        return parts[0] if len(parts) == 1 else xp.concat(parts, axis=0)
 
     # -- persistence -------------------------------------------------------------------------
     @classmethod

@@ -123,9 +123,6 @@ class GroupedStage(CalibrationStage):
         coded = self.base.code_rows(probabilities, decoded)
         return None if coded is None else self._split(coded, labels)
 
-    def score_rows_on_device(self, probabilities, labels, xp):  # pragma: no cover
-        raise RuntimeError("GroupedStage: groups are calibrated on the host")
-
     def _cells(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         split = self.n_base * self.n_user_groups
         return values[:split].reshape(self.n_base, self.n_user_groups), values[split:]

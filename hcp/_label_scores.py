@@ -50,8 +50,19 @@ class LabelScoreClassifier(ConformalClassifierMixin):
     def _thresholds(self) -> np.ndarray | float:
         raise NotImplementedError
 
-    def _set_builder(self, dtype: np.dtype):
-        return self._score().set_rule(self._thresholds(), dtype)
+    def _set_builder(self, dtype: np.dtype, xp: Any = None, device: Any = None):
+        """Function from probability rows of ``dtype`` to their sets: numpy rows
+        (``(block, out=None)``, the score's set rule), or with ``xp`` rows of that namespace on
+        ``device`` — a floor score (LAC) compares ``p >= floor`` there in the input dtype,
+        other scores are computed on the host (the same sets)."""
+        rule = self._score().set_rule(self._thresholds(), dtype)
+        if xp is None:
+            return rule
+        floors = self._score().floors(np.atleast_1d(np.asarray(self._thresholds())), dtype)
+        if floors is None:
+            return host_fallback(rule, xp, device)
+        floors_xp = from_numpy(floors, xp, device)[None, :]
+        return lambda block: block >= floors_xp
 
     _supports_groups = True
 
@@ -71,12 +82,3 @@ class LabelScoreClassifier(ConformalClassifierMixin):
         floors = floors.reshape(per_group.shape)
         table = np.broadcast_to(floors, (int(floors.shape[0]), int(self.n_classes_)))
         return lambda block, positions, out: np.greater_equal(block, table[positions], out=out)
-
-    def _set_builder_on_device(self, dtype: np.dtype, xp: Any, device: Any):
-        """A floor score: ``p >= floor`` on the device, in the input dtype; others via the
-        host."""
-        floors = self._score().floors(np.atleast_1d(np.asarray(self._thresholds())), dtype)
-        if floors is None:
-            return host_fallback(self._set_builder(dtype), xp, device)
-        floors_xp = from_numpy(floors, xp, device)[None, :]
-        return lambda block: block >= floors_xp

@@ -13,14 +13,12 @@ whose target the gate cannot reach is calibrated without the gate (``unattainabl
 
 from __future__ import annotations
 
-import math
 import warnings
 from typing import Any
 
 import numpy as np
 
 from hcp._array_api import (
-    foreign_namespace,
     from_numpy,
     host_fallback,
     scatter_rows,
@@ -28,9 +26,11 @@ from hcp._array_api import (
 )
 from hcp._base import ConformalClassifierMixin
 from hcp._gate_bounds import SCREEN_MARGIN as _MARGIN
-from hcp._gate_bounds import Float32KL as _Float32KL
+from hcp._gate_bounds import Float32KL as _Float32KL  # noqa: F401 (old name, importable)
 from hcp._gate_bounds import float_floor as _float_floor
-from hcp._gate_bounds import kl_mass_floor as _kl_mass_floor
+from hcp._gate_bounds import kl_lower_bound as _kl_lower_bound  # noqa: F401
+from hcp._gate_bounds import kl_mass_floor as _kl_mass_floor  # noqa: F401
+from hcp._gate_bounds import xlogx_over as _xlogx_over  # noqa: F401
 from hcp._groups import GROUP_ATTRIBUTES
 from hcp._hierarchical_groups import (
     GROUP_EXTRA_ATTRIBUTES,
@@ -62,14 +62,12 @@ from hcp.persistence import (
 )
 from hcp.quantile import conformal_rank, conformal_ranks, minimum_calibration_size
 from hcp.risk import ConformalRiskControl, LossCurves
+from hcp.score_objects import GeometricScore, geometric_score, saved_geometric_score
 from hcp.scores import (
     DEFAULT_EPSILON,
     GEOMETRIC_SCORE_NAMES,
-    _kl_scores,
     background_mask,
-    kl_scores,
     lac_scores,
-    occupied_scores,
     row_sum,
 )
 from hcp.tree import LabelTree
@@ -123,10 +121,11 @@ class _GeometricStage(CalibrationStage):
         return self.model.is_rare_
 
     def code_rows(self, probabilities, labels):
-        if self.model.geometric_score != "lac" or probabilities.dtype != np.float16:
+        if probabilities.dtype != np.float16:
             return None
         rows = self._rows(labels)
-        return float16_codes(probabilities[rows], labels[rows]), self.position[labels[rows]], None
+        codes = self.model._gate().float16_codes(probabilities[rows], labels[rows])
+        return None if codes is None else (codes, self.position[labels[rows]], None)
 
     def ranks(self, counts, tally):
         missing = self.model.rare_classes_[counts == 0]
@@ -468,6 +467,24 @@ def _warn_fallback(model: HierarchicalConformalClassifier, unreached: np.ndarray
     warnings.warn("; ".join(parts) + f"; {then}", UserWarning, stacklevel=4)
 
 
+def _gate_passes(gate: GeometricScore, rows: np.ndarray, rare: np.ndarray,
+                 thresholds: np.ndarray, scores_of: Any) -> np.ndarray:
+    """``(n,)`` bool: whether each row passes a gate with threshold ``thresholds[j]`` for rare
+    class ``rare[j]``; ``scores_of(labels)`` scores the rows for those labels. A floor score
+    compares ``p_y`` with its floors in the rows' dtype; another per-class score is scored
+    for each rare class; a label-free one once, against the largest threshold."""
+    floors = gate.floors(thresholds, rows.dtype)
+    if floors is not None:
+        return np.asarray((rows[:, rare] >= floors[None, :]).any(axis=1))
+    if gate.per_class:
+        passes = np.zeros(rows.shape[0], dtype=bool)
+        for label, threshold in zip(rare.tolist(), np.asarray(thresholds).tolist(),
+                                    strict=True):  # a few rare classes
+            passes |= scores_of(np.full(rows.shape[0], label, dtype=np.int64)) <= threshold
+        return passes
+    return scores_of(np.zeros(rows.shape[0], dtype=np.int64)) <= np.max(thresholds)
+
+
 @register
 class HierarchicalConformalClassifier(ConformalClassifierMixin):
     """Hierarchical conformal classifier (HCP): occupied recall for rare classes, then
@@ -530,9 +547,11 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
     empty_class : int or collection of int
         Background class index (0 for SemanticKITTI, 17 for Occ3D) or several (the KL reference
         then puts ε on each of them).
-    geometric_score : {"kl", "lac", "occupied"}
+    geometric_score : {"kl", "lac", "occupied"} or hcp.score_objects.GeometricScore
         ``"kl"``: Eq. 3 (:func:`hcp.scores.kl_scores`); ``"lac"``: the per-rare-class class score
-        ``1 - p_y``; ``"occupied"``: ``1 - sum of non-background probabilities``.
+        ``1 - p_y``; ``"occupied"``: ``1 - sum of non-background probabilities``; or a score
+        object (:class:`hcp.score_objects.KL`, ``ClassScore``, ``Occupied``, or a custom
+        :class:`hcp.score_objects.GeometricScore`, whose gate is exact but screens fewer rows).
     epsilon : float
         ε of the KL reference (default :data:`hcp.scores.DEFAULT_EPSILON` = 1e-3).
     rule : {"direct", "paper"}
@@ -734,13 +753,7 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         return resolved
 
     def _check_params(self, n_classes: int) -> dict:
-        if not isinstance(self.geometric_score, str) or (
-            self.geometric_score not in GEOMETRIC_SCORE_NAMES
-        ):
-            raise ValueError(
-                f"geometric_score: unknown score {self.geometric_score!r}; choose one of "
-                f"{list(GEOMETRIC_SCORE_NAMES)}"
-            )
+        self._gate()
         for name, names in (("rule", RULE_NAMES), ("unattainable", UNATTAINABLE_NAMES)):
             value = getattr(self, name)
             if not isinstance(value, str) or value not in names:
@@ -834,12 +847,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         geometric score with the classes outside the node as the background (``kl``: the
         reference ε outside the node, 1 inside; ``occupied``: 1 - the node's mass; ``lac``:
         ``1 - p_y`` of the label, as at the top gate)."""
-        if self.geometric_score == "lac":
-            return lac_scores(rows, labels)
         outside = np.flatnonzero(~self.tree_.membership[self.gated_nodes_[position]])
-        if self.geometric_score == "kl":
-            return _kl_scores(rows, outside, -np.log(float(self.epsilon)))
-        return occupied_scores(rows, outside)
+        return self._gate().scores(rows, labels, empty_class=outside, epsilon=self.epsilon)
 
     def _node_passes(self, rows: np.ndarray) -> np.ndarray:
         """``(n, M_g)`` bool: whether each row passes each gated node's gate (exact: the
@@ -847,14 +856,11 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         out = np.empty((rows.shape[0], self.gated_nodes_.shape[0]), dtype=bool)
         table = self.node_gate_thresholds_
         assert table is not None  # fitted with gated nodes
+        gate = self._gate()
         for position in range(self.gated_nodes_.shape[0]):  # a few nodes
             rare = np.flatnonzero(~np.isnan(table[position]))
-            if self.geometric_score == "lac":
-                floors = lac_floors(table[position, rare], rows.dtype)[None, :]
-                out[:, position] = (rows[:, rare] >= floors).any(axis=1)
-            else:
-                scores = self._node_scores(position, rows, np.zeros(0, dtype=np.int64))
-                out[:, position] = scores <= np.max(table[position, rare])
+            out[:, position] = _gate_passes(gate, rows, rare, table[position, rare],
+                                            lambda r, p=position: self._node_scores(p, rows, r))
         return out
 
     def _path_passes(self, rows: np.ndarray) -> np.ndarray:
@@ -986,10 +992,9 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         )
         check_lowest_score(levels, LOWEST_LABEL_SCORE, "semantic_thresholds_", "a 'lac' score")
         # KL(p || r) >= -log(sum r) (Gibbs), with r = epsilon on the background, 1 elsewhere
-        lowest_gate = (-np.log(k * max(float(self.epsilon), 1.0)) - 1.0
-                       if self.geometric_score == "kl" else LOWEST_LABEL_SCORE)
-        check_lowest_score(gates, lowest_gate, "occupied_thresholds_",
-                           f"the {self.geometric_score!r} score")
+        gate = self._gate()
+        check_lowest_score(gates, gate.lowest(k, float(self.epsilon)), "occupied_thresholds_",
+                           f"the {gate.name or gate!r} score")
         fitted.update(
             background_=background, is_rare_=is_rare, rare_classes_=rare, alpha_=alpha,
             occupied_hits_=hits, occupied_misses_=misses, occupied_alpha_=occupied_alpha,
@@ -1174,12 +1179,8 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
             rows = np.flatnonzero(labels == target)
             block = probabilities[rows]
             check_probability_values(block, f"{name} (rows of rare class {target})")
-            if self.geometric_score == "lac":
-                scores = lac_scores(block, labels[rows])
-            elif self.geometric_score == "kl":
-                scores = kl_scores(block, background, self.epsilon)
-            else:
-                scores = occupied_scores(block, background)
+            scores = self._gate().scores(block, labels[rows], empty_class=background,
+                                         epsilon=self.epsilon)
             if rows.size == 0:
                 raise ValueError(f"rare_classes: class {target} has no calibration rows; the "
                                  "per-scan gate cannot be calibrated")
@@ -1249,48 +1250,68 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         return {"voxel": voxel, "scan": scan}
 
     # -- geometric level -----------------------------------------------------------------
+    def saved_params(self) -> dict[str, Any]:
+        params = super().saved_params()
+        params["geometric_score"] = saved_geometric_score(self.geometric_score)
+        return params
+
+    def _gate(self) -> GeometricScore:
+        """The geometric score object of ``geometric_score`` (a name or an object)."""
+        return geometric_score(self.geometric_score)
+
     def _geometric_scores_of_labels(self, probabilities: np.ndarray, labels: np.ndarray):
-        if self.geometric_score == "lac":
-            return lac_scores(probabilities, labels)
-        return self._label_free_scores(probabilities)
+        return self._gate().scores(probabilities, labels,
+                                   empty_class=np.flatnonzero(self.background_),
+                                   epsilon=self.epsilon)
 
     def _label_free_scores(self, probabilities: np.ndarray) -> np.ndarray:
-        if self.geometric_score == "kl":
-            if foreign_namespace(probabilities) is not None:
-                return kl_scores(probabilities, np.flatnonzero(self.background_), self.epsilon)
-            return _kl_scores(np.asarray(probabilities), np.flatnonzero(self.background_),
-                              -np.log(float(self.epsilon)))
-        return occupied_scores(probabilities, np.flatnonzero(self.background_))
+        return self._gate().scores(probabilities, None,
+                                   empty_class=np.flatnonzero(self.background_),
+                                   epsilon=self.epsilon)
 
-    def _occupied_builder(self, dtype: np.dtype):
-        """Function from probability rows of ``dtype`` to the predicted-occupied mask.
+    def _occupied_builder(self, dtype: np.dtype, xp: Any = None, device: Any = None):
+        """Function from probability rows of ``dtype`` to the predicted-occupied mask: numpy
+        rows, or with ``xp`` rows of that namespace on ``device`` (the same decisions).
 
         Exact — the same decisions as comparing the float64 geometric scores with the gate —
         but rows whose score provably clears the gate are decided from the background mass
-        alone, so confident empty rows cost no logarithms, and the KL score of the other rows
-        is estimated in float32 first (:class:`_Float32KL`): only rows whose estimate lies
-        within its error band of the gate are scored in float64.
+        alone (:meth:`hcp.score_objects.GeometricScore.mass_floor`), so confident empty rows
+        cost no logarithms. On numpy rows the other rows' scores are estimated first (KL: in
+        float32, :class:`hcp._gate_bounds.Float32KL`) and only rows within the estimate's error
+        band of the gate are scored in float64; on a device they are scored in float64 there
+        and rows near the gate are rescored on the host.
         """
-        rare = self.rare_classes_
-        if self.geometric_score == "lac":
-            floors = lac_floors(self.occupied_thresholds_[rare], dtype)[None, :]
-            return lambda block: (block[:, rare] >= floors).any(axis=1)
-        gate = float(np.max(self.occupied_thresholds_[rare]))
-        if gate == np.inf:
-            return lambda block: np.ones(block.shape[0], dtype=bool)
+        gate, rare = self._gate(), self.rare_classes_
+        thresholds = self.occupied_thresholds_[rare]
+        floors = gate.floors(thresholds, dtype)
+        if floors is not None:  # one comparison in the input dtype per rare class
+            if xp is None:
+                return lambda block: (block[:, rare] >= floors[None, :]).any(axis=1)
+            floors_xp, rare_xp = from_numpy(floors, xp, device), from_numpy(rare, xp, device)
+            return lambda block: xp.any(xp.take(block, rare_xp, axis=1) >= floors_xp[None, :],
+                                        axis=1)
+        on_host = type(gate).device_scores is GeometricScore.device_scores  # no device scores
+        if gate.per_class or (xp is not None and on_host):
+            host = self._per_class_gate(gate, rare, thresholds) if gate.per_class else (
+                self._occupied_builder(dtype))
+            return host if xp is None else host_fallback(host, xp, device)
+        limit = float(np.max(thresholds))
+        if limit == np.inf:
+            if xp is None:
+                return lambda block: np.ones(block.shape[0], dtype=bool)
+            return lambda block: xp.ones(block.shape[0], dtype=xp.bool, device=device)
         background = np.flatnonzero(self.background_)
         n_background = background.shape[0]
         n_other = self.n_classes_ - n_background
         tolerance = SUM_TOLERANCE[np.dtype(dtype)]
-        margin = _MARGIN * (1.0 + abs(gate))
-        log_epsilon = np.log(self.epsilon)
-        kl = self.geometric_score == "kl"
+        margin = _MARGIN * (1.0 + abs(limit))
         # Rows whose background mass reaches the floor provably score above the gate.
-        floor = (_kl_mass_floor(gate + margin, n_background, n_other, tolerance, log_epsilon)
-                 if kl else gate + margin + tolerance)
+        floor = gate.mass_floor(limit + margin, n_background, n_other, tolerance,
+                                float(self.epsilon))
+        if xp is not None:
+            return self._device_gate(gate, limit, floor, dtype, xp, device)
         floor_in_dtype = _float_floor(floor, dtype) if n_background == 1 else None
-        estimate = (_Float32KL(self.n_classes_, background, log_epsilon, tolerance) if kl
-                    else None)
+        estimate = gate.estimate(self.n_classes_, background, float(self.epsilon), tolerance)
 
         def occupied(block: np.ndarray) -> np.ndarray:
             if floor_in_dtype is not None:  # one comparison in the input dtype, no float64 copy
@@ -1303,77 +1324,46 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
             # every row unsure (a pass over the non-background voxels): no copy of the block
             rows = block if unsure.size == block.shape[0] else block[unsure]
             if estimate is not None:
-                # A float32 score, off the float64 one by less than its band: rows outside
-                # the band are decided by it, the few inside it are scored exactly.
+                # An estimate off the float64 score by less than its band: rows outside the
+                # band are decided by it, the few inside it are scored exactly.
                 approximate = estimate(rows)
-                sure_in = approximate < gate - estimate.band
-                left = ~sure_in & (approximate <= gate + estimate.band)
+                band = estimate.band + margin
+                sure_in = approximate < limit - band
+                left = ~sure_in & (approximate <= limit + band)
             else:
-                # s = 1 - (non-background mass), rows sum to 1 ± tolerance: s = mass ± tolerance.
-                sure_in = row_sum(rows, background) + tolerance < gate - margin
+                sure_in = np.zeros(rows.shape[0], dtype=bool)
                 left = ~sure_in
             result[unsure[sure_in]] = True
             if left.any():
-                result[unsure[left]] = self._label_free_scores(rows[left]) <= gate
+                result[unsure[left]] = self._label_free_scores(rows[left]) <= limit
             return result
 
         return occupied
 
-    def _occupied_builder_on_device(self, dtype: np.dtype, xp: Any, device: Any):
-        """:meth:`_occupied_builder` on device arrays, with the same decisions: the LAC gate
-        compares in the input dtype; ``kl`` / ``occupied`` scores are computed in float64 on
-        the device and rows near the gate are rescored on the host."""
-        rare = self.rare_classes_
-        if self.geometric_score == "lac":
-            floors = from_numpy(lac_floors(self.occupied_thresholds_[rare], dtype), xp, device)
-            rare_xp = from_numpy(rare, xp, device)
-            return lambda block: xp.any(
-                xp.take(block, rare_xp, axis=1) >= floors[None, :], axis=1
-            )
-        gate = float(np.max(self.occupied_thresholds_[rare]))
-        if gate == np.inf:
-            return lambda block: xp.ones(block.shape[0], dtype=xp.bool, device=device)
+    def _per_class_gate(self, gate: GeometricScore, rare: np.ndarray, thresholds: np.ndarray):
+        """The gate of a per-class score without floors: some rare class passes its own."""
+        background = np.flatnonzero(self.background_)
+        return lambda block: _gate_passes(gate, block, rare, thresholds, lambda r: gate.scores(
+            block, r, empty_class=background, epsilon=self.epsilon))
+
+    def _device_gate(self, gate: GeometricScore, limit: float, floor: float, dtype: np.dtype,
+                     xp: Any, device: Any):
+        """The label-free gate on device rows: the background-mass screen, float64 scores on
+        the device, and host rescoring of the rows near the gate (the numpy decisions)."""
         background = from_numpy(np.flatnonzero(self.background_), xp, device)
         others = from_numpy(np.flatnonzero(~self.background_), xp, device)
-        n_background, n_other = int(background.shape[0]), int(others.shape[0])
-        tolerance = SUM_TOLERANCE[np.dtype(dtype)]
-        margin = _MARGIN * (1.0 + abs(gate))
-        log_epsilon = float(np.log(self.epsilon))
-
-        def xlogx_over(x, scale):
-            positive = x > 0
-            return xp.where(positive, x * xp.log(xp.where(positive, x, 1.0) / scale), 0.0)
-
-        def exact_scores(wide):
-            if self.geometric_score == "occupied":
-                return 1.0 - xp.sum(xp.take(wide, others, axis=1), axis=1)
-            positive = wide > 0
-            logs = xp.log(xp.where(positive, wide, xp.ones_like(wide)))
-            return xp.sum(wide * logs, axis=1) - log_epsilon * xp.sum(
-                xp.take(wide, background, axis=1), axis=1
-            )
+        epsilon = float(self.epsilon)
 
         def occupied(block):
-            # The numpy builder's screen first: rows whose background mass alone proves they
-            # clear the gate cost no logarithms; the rest are scored (and, near the gate,
-            # rescored on the host).
             mass = xp.sum(xp.take(block, background, axis=1), axis=1, dtype=xp.float64)
-            if self.geometric_score == "occupied":
-                sure_out = mass - tolerance > gate + margin
-            else:
-                low = xp.clip(1.0 - mass - tolerance, min=0.0)
-                high = xp.clip(1.0 - mass + tolerance, min=0.0)
-                t_min = xp.minimum(xp.maximum(xp.full_like(mass, n_other / math.e), low), high)
-                bound = (xlogx_over(mass, n_background) + xlogx_over(t_min, n_other)
-                         - log_epsilon * mass)
-                sure_out = bound > gate + margin
-            rows = xp.nonzero(~sure_out)[0]
+            rows = xp.nonzero(mass < floor)[0]
             result = xp.zeros(block.shape[0], dtype=xp.bool, device=device)
             if rows.shape[0] == 0:
                 return result
             candidates = xp.take(block, rows, axis=0)
-            scores = exact_scores(xp.astype(candidates, xp.float64))
-            decided = screened_at_most(candidates, scores, gate, self._label_free_scores, xp)
+            scores = gate.device_scores(xp.astype(candidates, xp.float64), background, others,
+                                        epsilon, xp)
+            decided = screened_at_most(candidates, scores, limit, self._label_free_scores, xp)
             return scatter_rows(result, rows, decided, xp)
 
         return occupied
@@ -1411,7 +1401,13 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         thresholds[fallback] = self.fallback_thresholds_[fallback]
         return thresholds
 
-    def _set_builder(self, dtype: np.dtype):
+    def _set_builder(self, dtype: np.dtype, xp: Any = None, device: Any = None):
+        """Function from probability rows of ``dtype`` to their sets (``(block, out=None)``);
+        with ``xp``, of rows of that namespace on ``device`` (the same sets)."""
+        if xp is not None:
+            if self.gated_nodes_.size:  # a tree's node gates: the host builder, the same sets
+                return host_fallback(self._set_builder(dtype), xp, device)
+            return self._device_sets(dtype, xp, device)
         occupied_of = self._occupied_builder(dtype)
         compare = FloorComparison(lac_floors(self._gated_thresholds(), dtype))
         fill_background = RowFill(self.background_)
@@ -1438,10 +1434,9 @@ class HierarchicalConformalClassifier(ConformalClassifierMixin):
         ungated[fallback] = True
         return build
 
-    def _set_builder_on_device(self, dtype: np.dtype, xp: Any, device: Any):
-        if self.gated_nodes_.size:  # a tree's node gates: the host builder, the same sets
-            return host_fallback(self._set_builder(dtype), xp, device)
-        occupied_of = self._occupied_builder_on_device(dtype, xp, device)
+    def _device_sets(self, dtype: np.dtype, xp: Any, device: Any):
+        """The sets of device rows in one comparison each side of the gate."""
+        occupied_of = self._occupied_builder(dtype, xp, device)
         floors = from_numpy(lac_floors(self._gated_thresholds(), dtype), xp, device)[None, :]
         # Outside the gate: the background classes, and the fallback classes that pass.
         outside = np.where(self.background_, -np.inf, np.inf)

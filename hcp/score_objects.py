@@ -44,6 +44,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from hcp._gate_bounds import Float32KL, kl_mass_floor
 from hcp._sets import FloorComparison, lac_floors
 from hcp._validation import check_score_params
 from hcp.calibration import float16_codes
@@ -57,12 +58,13 @@ from hcp.scores import (
     lac_scores,
     occupied_scores,
     raps_scores,
+    row_sum,
     topk_scores,
 )
 
 __all__ = ["LabelScore", "LAC", "APS", "RAPS", "TopK", "LABEL_SCORE_TYPES", "label_score",
            "GeometricScore", "KL", "Occupied", "ClassScore", "GEOMETRIC_SCORE_TYPES",
-           "geometric_score", "saved_label_score"]
+           "geometric_score", "saved_geometric_score", "saved_label_score"]
 
 class LabelScore:
     """A label-conditional conformity score (low = the label looks right).
@@ -264,8 +266,11 @@ class GeometricScore:
     """A geometric score of HCP's gate (low = the row looks occupied).
 
     ``per_class`` scores (:class:`ClassScore`) depend on the rare class a row is scored for;
-    the others are a function of the row alone. ``empty_class`` and ``epsilon`` are the
-    estimator's parameters, passed to every call.
+    the others are a function of the row alone. ``empty_class`` (the background classes the
+    score is computed against: the model's, or the classes outside a tree node) and
+    ``epsilon`` are the estimator's, passed to every call. A subclass defines :meth:`scores`;
+    the other methods are optional screens that let HCP decide most rows without a float64
+    score, each exact (the float64 decision).
     """
 
     name: ClassVar[str | None] = None
@@ -281,6 +286,35 @@ class GeometricScore:
         """A value no score of rows summing to 1 falls below (checks saved thresholds)."""
         return LOWEST_LABEL_SCORE
 
+    def float16_codes(self, probabilities: Any, labels: Any) -> np.ndarray | None:
+        """uint16 codes of the scores of float16 rows (as :meth:`LabelScore.float16_codes`),
+        or ``None``: this score has none."""
+        return None
+
+    def floors(self, thresholds: Any, dtype: Any) -> np.ndarray | None:
+        """A per-class score that passes iff ``p_y`` reaches a floor: the floors in ``dtype``
+        of ``thresholds`` (one per rare class); ``None`` otherwise."""
+        return None
+
+    def mass_floor(self, limit: float, n_background: int, n_other: int, tolerance: float,
+                   epsilon: float) -> float:
+        """The smallest background mass from which every row (summing to ``1 ± tolerance``)
+        provably scores above ``limit`` (``inf``: no such screen)."""
+        return np.inf
+
+    def estimate(self, n_classes: int, background: np.ndarray, epsilon: float,
+                 tolerance: float) -> Any:
+        """A cheap estimate of the scores, ``f(rows)`` with an attribute ``band`` bounding its
+        distance from the float64 score of rows summing to ``1 ± tolerance``, or ``None``."""
+        return None
+
+    def device_scores(self, rows: Any, background: Any, others: Any, epsilon: float,
+                      xp: Any) -> Any:
+        """Float64 scores of float64 device rows computed on the device (within rounding of
+        :meth:`scores`: the caller rescores rows near its threshold on the host), or ``None``:
+        score on the host."""
+        return None
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
 
@@ -289,6 +323,17 @@ class GeometricScore:
 
     def __hash__(self) -> int:
         return hash(type(self))
+
+
+class _BackgroundMass:
+    """The occupied score's estimate: the background mass (the score is ``1 - (other
+    mass)``, within the row-sum tolerance of it)."""
+
+    def __init__(self, background: np.ndarray, tolerance: float):
+        self.background, self.band = background, tolerance
+
+    def __call__(self, rows: np.ndarray) -> np.ndarray:
+        return row_sum(rows, self.background)
 
 
 class KL(GeometricScore):
@@ -309,6 +354,17 @@ class KL(GeometricScore):
         # KL(p || r) >= -log(sum r) (Gibbs), with r = epsilon on the background, 1 elsewhere
         return -math.log(n_classes * max(float(epsilon), 1.0)) - 1.0
 
+    def mass_floor(self, limit, n_background, n_other, tolerance, epsilon):
+        return kl_mass_floor(limit, n_background, n_other, tolerance, math.log(epsilon))
+
+    def estimate(self, n_classes, background, epsilon, tolerance):
+        return Float32KL(n_classes, background, math.log(epsilon), tolerance)
+
+    def device_scores(self, rows, background, others, epsilon, xp):
+        logs = xp.log(xp.where(rows > 0, rows, xp.ones_like(rows)))
+        return xp.sum(rows * logs, axis=1) - math.log(epsilon) * xp.sum(
+            xp.take(rows, background, axis=1), axis=1)
+
 
 class Occupied(GeometricScore):
     """``1 - sum of the non-background probabilities`` (:func:`hcp.scores.occupied_scores`)."""
@@ -318,10 +374,19 @@ class Occupied(GeometricScore):
     def scores(self, probabilities, labels=None, *, empty_class=0, epsilon=DEFAULT_EPSILON):
         return occupied_scores(probabilities, empty_class)
 
+    def mass_floor(self, limit, n_background, n_other, tolerance, epsilon):
+        return limit + tolerance  # the score is the background mass within the tolerance
+
+    def estimate(self, n_classes, background, epsilon, tolerance):
+        return _BackgroundMass(background, tolerance)
+
+    def device_scores(self, rows, background, others, epsilon, xp):
+        return 1.0 - xp.sum(xp.take(rows, others, axis=1), axis=1)
+
 
 class ClassScore(GeometricScore):
     """The paper's "class score" as a gate: ``1 - p_y`` for the rare class ``y`` a row is
-    scored for (name ``"lac"``).
+    scored for (name ``"lac"``); it passes iff ``p_y`` reaches a floor.
 
     Examples
     --------
@@ -336,6 +401,14 @@ class ClassScore(GeometricScore):
         if labels is None:
             raise ValueError("labels: the class score of a gate needs each row's rare class")
         return lac_scores(probabilities, labels)
+
+    def float16_codes(self, probabilities, labels):
+        if probabilities.dtype != np.float16:
+            return None
+        return float16_codes(probabilities, labels)
+
+    def floors(self, thresholds, dtype):
+        return lac_floors(np.atleast_1d(np.asarray(thresholds, dtype=np.float64)), dtype)
 
 
 #: The built-in geometric scores by name, in the order of
@@ -362,3 +435,22 @@ def geometric_score(score: Any) -> GeometricScore:
                          "hcp.score_objects.GeometricScore")
     return GEOMETRIC_SCORE_TYPES[score]()
 
+
+def saved_geometric_score(score: Any) -> str:
+    """The name a file stores for an estimator's ``geometric_score``: a name as it is, a
+    built-in object its name; a custom object is refused (a file holds no code).
+
+    Examples
+    --------
+    >>> saved_geometric_score(KL()), saved_geometric_score("occupied")
+    ('kl', 'occupied')
+    """
+    if not isinstance(score, GeometricScore):
+        return score
+    if score.name is None or GEOMETRIC_SCORE_TYPES.get(score.name) is not type(score):
+        raise ValueError(
+            f"geometric_score: {score!r} is a custom score object, which a JSON file cannot "
+            f"hold (only the built-in scores {list(GEOMETRIC_SCORE_TYPES)} are saved, by "
+            "name); keep the model in memory or refit it after loading"
+        )
+    return score.name

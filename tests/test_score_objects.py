@@ -186,3 +186,93 @@ def test_a_custom_geometric_score_is_a_gate_score():
     np.testing.assert_allclose(GateMiss(1, Entropy()).voxel_scores(probs, labels),
                                np.sum(rows * np.log(rows), axis=1))
     assert repr(Entropy()) == "Entropy()"
+
+
+HCP_GATES = [("kl", KL()), ("lac", ClassScore()), ("occupied", Occupied())]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32, np.float16])
+@pytest.mark.parametrize("name, obj", HCP_GATES)
+def test_hcp_takes_a_geometric_name_or_its_object_with_identical_models(name, obj, dtype):
+    from hcp import HierarchicalConformalClassifier
+
+    p, y = make_rows(3000, 5, seed=21, dtype=dtype)
+    make = lambda score: HierarchicalConformalClassifier(  # noqa: E731
+        alpha=0.15, rare_classes=[3, 4], occupied_alpha=0.1, geometric_score=score)
+    by_name, by_object = make(name).fit(p[:2000], y[:2000]), make(obj).fit(p[:2000], y[:2000])
+    assert by_object.to_json() == by_name.to_json()
+    np.testing.assert_array_equal(by_object.predict_set(p[2000:]), by_name.predict_set(p[2000:]))
+    np.testing.assert_array_equal(by_object.predict_occupied(p[2000:]),
+                                  by_name.predict_occupied(p[2000:]))
+
+
+class MaxProbability(GeometricScore):
+    """A custom label-free gate: ``1 - max non-background probability``."""
+
+    def scores(self, probabilities, labels=None, *, empty_class=0, epsilon=1e-3):
+        p = np.asarray(probabilities, dtype=np.float64)
+        keep = np.ones(p.shape[1], dtype=bool)
+        keep[np.atleast_1d(empty_class)] = False
+        return 1.0 - p[:, keep].max(axis=1)
+
+
+class RareClassSquared(GeometricScore):
+    """A custom per-class gate without floors: ``1 - p_y^2``."""
+
+    per_class = True
+
+    def scores(self, probabilities, labels=None, *, empty_class=0, epsilon=1e-3):
+        p = np.asarray(probabilities, dtype=np.float64)
+        return 1.0 - p[np.arange(p.shape[0]), labels] ** 2
+
+
+@pytest.mark.parametrize("gate", [MaxProbability(), RareClassSquared()])
+def test_a_custom_geometric_score_gates_hcp_exactly_and_is_not_saved(gate):
+    from hcp import HierarchicalConformalClassifier
+
+    p, y = make_rows(3000, 5, seed=22)
+    model = HierarchicalConformalClassifier(alpha=0.15, rare_classes=[3, 4], occupied_alpha=0.1,
+                                            geometric_score=gate).fit(p[:2000], y[:2000])
+    test = p[2000:]
+    background = [0]
+    if gate.per_class:  # some rare class passes its own threshold
+        want = np.zeros(test.shape[0], dtype=bool)
+        for r in (3, 4):
+            want |= gate.scores(test, np.full(test.shape[0], r)) <= model.occupied_thresholds_[r]
+    else:
+        want = gate.scores(test, empty_class=background) <= np.nanmax(model.occupied_thresholds_)
+    np.testing.assert_array_equal(model.predict_occupied(test), want)
+    for r in (3, 4):  # each rare class's threshold: the conformal quantile of its own rows
+        rows = y[:2000] == r
+        scores = np.sort(gate.scores(p[:2000][rows], np.full(int(rows.sum()), r),
+                                     empty_class=background))
+        k = int(np.ceil((rows.sum() + 1) * 0.9))
+        assert model.occupied_thresholds_[r] == (scores[k - 1] if k <= rows.sum() else np.inf)
+    with pytest.raises(ValueError, match="geometric_score: .* custom score object"):
+        model.to_json()
+
+
+@pytest.mark.parametrize("gate", [MaxProbability(), RareClassSquared(), KL()])
+def test_score_objects_on_device_arrays_give_the_numpy_sets(gate):
+    torch = pytest.importorskip("torch")
+    from hcp import HierarchicalConformalClassifier
+
+    p, y = make_rows(2000, 5, seed=23)
+    model = HierarchicalConformalClassifier(alpha=0.15, rare_classes=[3, 4], occupied_alpha=0.1,
+                                            geometric_score=gate).fit(p[:1000], y[:1000])
+    with hcp.config_context(cpu_tensors="torch"):  # the device code on CPU tensors
+        on_device = HierarchicalConformalClassifier(
+            alpha=0.15, rare_classes=[3, 4], occupied_alpha=0.1, geometric_score=gate).fit(
+            torch.from_numpy(p[:1000]), torch.from_numpy(y[:1000]))
+        sets = on_device.predict_set(torch.from_numpy(p[1000:]))
+        occupied = on_device.predict_occupied(torch.from_numpy(p[1000:]))
+    np.testing.assert_array_equal(on_device.occupied_thresholds_, model.occupied_thresholds_)
+    np.testing.assert_array_equal(sets.numpy(), model.predict_set(p[1000:]))
+    np.testing.assert_array_equal(occupied.numpy(), model.predict_occupied(p[1000:]))
+    scp = SplitConformalClassifier(alpha=0.1, score=Squared()).fit(p[:1000], y[:1000])
+    with hcp.config_context(cpu_tensors="torch"):
+        device_scp = SplitConformalClassifier(alpha=0.1, score=Squared()).fit(
+            torch.from_numpy(p[:1000]), torch.from_numpy(y[:1000]))
+        device_sets = device_scp.predict_set(torch.from_numpy(p[1000:]))
+    assert device_scp.threshold_ == scp.threshold_
+    np.testing.assert_array_equal(device_sets.numpy(), scp.predict_set(p[1000:]))
