@@ -128,10 +128,15 @@ class FanOutStage(CalibrationStage):
         return np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
 
     def finish(self, thresholds, counts, tally):
+        """Each part's attributes go to its own model (the estimator's, member 0, and the
+        group models'), so this stage stores them itself and returns ``None``; ``after``
+        then reads them."""
         for index, (_, stage) in enumerate(self.parts):
             window = slice(self.offsets[index], self.offsets[index + 1])
-            stage.finish(np.asarray(thresholds[window]), np.asarray(counts[window]),
-                         self._part_tally(tally, index, stage))
+            fitted = stage.finish(np.asarray(thresholds[window]), np.asarray(counts[window]),
+                                  self._part_tally(tally, index, stage))
+            for name, value in (fitted or {}).items():
+                setattr(stage.model, name, value)
         if self.after is not None:
             cells = None
             if self.cell_counts:

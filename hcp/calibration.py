@@ -98,7 +98,8 @@ class CalibrationStage(ABC):
     ) -> dict[str, Any] | None:
         """The fitted attributes the selected thresholds give, ``{name: value}``, which the
         plan (:class:`CalibrationPlan`) stores on the estimator. (A stage that stores its
-        attributes itself returns ``None``; the built-in HCP stages still do.)"""
+        attributes itself returns ``None``: HCP's fan-out stage with groups, which fits one
+        model per group besides the estimator.)"""
 
 
 def group_counts(groups: Any, n_rows: int, n_groups: int) -> np.ndarray:

@@ -138,8 +138,9 @@ class _GeometricStage(CalibrationStage):
 
     def finish(self, thresholds, counts, tally):
         model = self.model
-        model.occupied_thresholds_ = np.full(model.n_classes_, np.nan)
-        model.occupied_thresholds_[model.rare_classes_] = thresholds
+        gates = np.full(model.n_classes_, np.nan)
+        gates[model.rare_classes_] = thresholds
+        return {"occupied_thresholds_": gates}
 
 
 class _SemanticStage(CalibrationStage):
@@ -201,7 +202,9 @@ class _SemanticStage(CalibrationStage):
                                                  occupied)
         return codes, groups, misses
 
-    def ranks(self, counts, tally):
+    def _levels(self, counts, tally):
+        """Per class: the gated rows, all rows, the plug-in α_o^y and Proposition 1's α_s^y
+        (a function of the counts and the misses: nothing is stored)."""
         model = self.model
         k = model.n_classes_
         hits, misses = counts[:k], tally
@@ -213,10 +216,13 @@ class _SemanticStage(CalibrationStage):
         occupied_alpha[plug_in] = misses[plug_in] / total[plug_in]
         # A non-rare class absent from calibration has no α_o: its threshold is +inf.
         occupied_alpha[~model.background_ & ~model.is_rare_ & (total == 0)] = np.nan
-        model.occupied_alpha_ = occupied_alpha
-        model.semantic_alpha_ = semantic_alpha(model.alpha_, occupied_alpha)
+        return hits, total, occupied_alpha, semantic_alpha(model.alpha_, occupied_alpha)
+
+    def ranks(self, counts, tally):
+        model = self.model
+        hits, total, occupied_alpha, semantic = self._levels(counts, tally)
         ranks = (_direct_ranks(model, total) if model.rule == "direct" else
-                 self._paper_ranks(hits, occupied_alpha))
+                 self._paper_ranks(hits, occupied_alpha, semantic))
         if not self.with_fallback:
             return ranks
         # A class whose gated rank lands beyond its gated rows (on a +inf) falls back to its
@@ -226,12 +232,12 @@ class _SemanticStage(CalibrationStage):
         fallback = conformal_ranks(total, np.where(wanted, model.alpha_, np.nan))
         return np.concatenate([ranks, fallback])
 
-    def _paper_ranks(self, hits, occupied_alpha):
+    def _paper_ranks(self, hits, occupied_alpha, semantic):
         """Proposition 1: rank at level α_s^y among the gated rows of y."""
         model = self.model
         ranks = np.zeros(model.n_classes_, dtype=np.int64)
         for y in np.flatnonzero(~model.background_):
-            a_s = model.semantic_alpha_[y]
+            a_s = semantic[y]
             if np.isnan(a_s):
                 ranks[y] = hits[y] + 1  # no calibration rows: +inf
             elif a_s == 0:  # (1 - 0)(1 - α_o) = 1 - α: reached by keeping the class (+inf)
@@ -255,19 +261,23 @@ class _SemanticStage(CalibrationStage):
     def finish(self, thresholds, counts, tally):
         model = self.model
         k = model.n_classes_
+        _, _, occupied_alpha, semantic = self._levels(counts, tally)
         gated = thresholds[:k].copy()
         gated[model.background_] = np.nan
-        model.semantic_thresholds_ = gated
-        model.occupied_hits_ = counts[:k].copy()
-        model.occupied_misses_ = tally
-        self.unreached = _unreached_classes(model)
-        model.fallback_thresholds_ = np.full(k, np.nan)
-        model.fallback_classes_ = np.zeros(0, dtype=np.int64)
+        self.unreached = _unreached_classes(model, gated)
+        fallback = np.full(k, np.nan)
+        fitted = {"occupied_alpha_": occupied_alpha, "semantic_alpha_": semantic,
+                  "semantic_thresholds_": gated, "occupied_hits_": counts[:k].copy(),
+                  "occupied_misses_": tally, "fallback_thresholds_": fallback,
+                  "fallback_classes_": np.zeros(0, dtype=np.int64)}
+        # What the size stage reads (this stage's own state, not the model's).
         self.size_candidates = np.zeros(0, dtype=np.int64)
+        self.gated_thresholds = gated
         if self.with_fallback:
             cccp = thresholds[k:]
-            model.fallback_thresholds_[self.unreached] = cccp[self.unreached]
-            model.fallback_classes_ = self.unreached
+            fallback[self.unreached] = cccp[self.unreached]
+            fitted["fallback_classes_"] = self.unreached
+            self.fallback_thresholds = fallback
             if model.rule == "direct":
                 # The gated threshold is never below CCCP's (the k-th smallest of a subset);
                 # where it is above, the gate may cost more set entries than it saves.
@@ -275,6 +285,7 @@ class _SemanticStage(CalibrationStage):
                 self.size_candidates = np.flatnonzero(finite & (gated > np.where(
                     finite, cccp, np.inf)))
                 self.cccp_thresholds = cccp
+        return fitted
 
 
 class _SizeStage(CalibrationStage):
@@ -291,8 +302,9 @@ class _SizeStage(CalibrationStage):
         self.model = model
         self.tally_size = 2 * model.n_classes_
         self.classes = semantic.size_candidates
-        self.gated = model.semantic_thresholds_[self.classes]
+        self.gated = semantic.gated_thresholds[self.classes]
         self.cccp = semantic.cccp_thresholds[self.classes]
+        self.fallback = semantic.fallback_thresholds
         self.occupied_of: dict = {}
         self.floors: dict = {}
 
@@ -341,13 +353,14 @@ class _SizeStage(CalibrationStage):
         return np.zeros(1, dtype=np.int64)
 
     def finish(self, thresholds, counts, tally):
-        model = self.model
-        k = model.n_classes_
+        k = self.model.n_classes_
         larger = tally[self.classes] > SIZE_MARGIN * tally[k + self.classes]
         switched = self.classes[larger]
         self.entries = {int(c): (int(tally[c]), int(tally[k + c])) for c in switched}
-        model.fallback_thresholds_[switched] = self.cccp[larger]
-        model.fallback_classes_ = np.flatnonzero(~np.isnan(model.fallback_thresholds_))
+        fallback = self.fallback.copy()
+        fallback[switched] = self.cccp[larger]
+        return {"fallback_thresholds_": fallback,
+                "fallback_classes_": np.flatnonzero(~np.isnan(fallback))}
 
 
 class _NodeGateStage(CalibrationStage):
@@ -392,7 +405,7 @@ class _NodeGateStage(CalibrationStage):
         model = self.model
         table = np.full((model.gated_nodes_.shape[0], model.n_classes_), np.nan)
         table[self.pairs[:, 0], self.pairs[:, 1]] = thresholds
-        model.node_gate_thresholds_ = table
+        return {"node_gate_thresholds_": table}
 
 
 def _direct_ranks(model: HierarchicalConformalClassifier, total: np.ndarray) -> np.ndarray:
@@ -418,10 +431,11 @@ def _rank_bumps(model: HierarchicalConformalClassifier) -> np.ndarray:
     return bumps
 
 
-def _unreached_classes(model: HierarchicalConformalClassifier) -> np.ndarray:
-    """Non-background classes whose gated threshold is +inf: the rank fell on a +inf (or
-    beyond the class's rows), so the gate cannot deliver their target."""
-    return np.flatnonzero(~model.background_ & (model.semantic_thresholds_ == np.inf))
+def _unreached_classes(model: HierarchicalConformalClassifier,
+                       gated: np.ndarray) -> np.ndarray:
+    """Non-background classes whose gated threshold (``gated``) is +inf: the rank fell on a
+    +inf (or beyond the class's rows), so the gate cannot deliver their target."""
+    return np.flatnonzero(~model.background_ & (gated == np.inf))
 
 
 def _rows_needed(alpha: float, extra: int) -> int:

@@ -101,3 +101,42 @@ def test_the_plan_refuses_groups_for_an_estimator_without_them_and_resets_state(
     assert model.group_values_ is None
     with pytest.raises(ValueError, match="alpha"):
         hcp.SplitConformalClassifier(alpha=2.0).calibration_plan(K)
+
+
+def _snapshot(model) -> dict:
+    return {key: np.array(value, copy=True) if isinstance(value, np.ndarray) else value
+            for key, value in vars(model).items()}
+
+
+def _same(before: dict, after: dict) -> bool:
+    return before.keys() == after.keys() and all(
+        np.array_equal(value, after[key], equal_nan=True) if isinstance(value, np.ndarray)
+        else value is after[key] or value == after[key] for key, value in before.items())
+
+
+@pytest.mark.parametrize("rule", ["direct", "paper"])
+def test_hcp_stages_rank_and_finish_without_touching_the_model(rule):
+    """Every HCP stage's ranks and finish leave the estimator as it was; only the plan's
+    record stores what finish returns — and the model is fit's."""
+    P, y = _rows(5000, 8)
+    make = lambda: hcp.HierarchicalConformalClassifier(  # noqa: E731
+        alpha=0.1, rare_classes=[3, 4], occupied_alpha=0.1, rule=rule,
+        unattainable="cccp" if rule == "direct" else "keep")
+    model = make()
+    plan = model.calibration_plan(K)
+    plan.set_rows(P.shape[0])
+    kinds = []
+    for stage in plan:
+        kinds.append(type(stage).__name__)
+        scores, groups, tally = stage.score_rows(P, y)
+        counts = group_counts(groups, scores.shape[0], stage.n_groups)
+        before = _snapshot(model)
+        ranks = stage.ranks(counts, tally)
+        np.testing.assert_array_equal(stage.ranks(counts, tally), ranks)
+        thresholds = kth_smallest_by_group(scores, groups, ranks, stage.n_groups)
+        fitted = stage.finish(thresholds, counts, tally)
+        assert _same(before, _snapshot(model)), type(stage).__name__
+        assert isinstance(fitted, dict) and fitted
+        plan.record(stage, thresholds, counts, tally)
+    assert kinds[:2] == ["_GeometricStage", "_SemanticStage"]
+    assert plan.done().to_json() == make().fit(P, y).to_json()
