@@ -548,10 +548,11 @@ def check_class_set(values: Any, n_classes: int, name: str) -> np.ndarray:
 def check_sets(sets: Any, name: str = "sets") -> Any:
     """Validate a ``(n, K)`` boolean prediction-set array: numpy (anything array-like is read
     as numpy) or an Array API array, which is returned as it is (the same checks)."""
-    from hcp._array_api import foreign_namespace, namespace_of
+    import array_api_compat  # (not hcp._array_api, which builds on this module)
 
-    array = sets if foreign_namespace(sets) is not None else np.asarray(sets)
-    if array.dtype != namespace_of(array).bool:
+    foreign = array_api_compat.is_array_api_obj(sets) and not isinstance(sets, np.ndarray)
+    array = sets if foreign else np.asarray(sets)
+    if array.dtype != array_api_compat.array_namespace(array).bool:
         raise TypeError(f"{name}: expected a boolean array (n, K), got dtype {array.dtype}")
     if len(array.shape) != 2:
         raise ValueError(f"{name}: expected a 2-D array (n, K), got shape {tuple(array.shape)}")
