@@ -11,7 +11,24 @@ otherwise", which is exact for every class the gate is not fitted on (docs/math.
 whose target the gate cannot reach is calibrated without the gate (``unattainable="cccp"``).
 """
 
-from hcp._gate_bounds import SCREEN_MARGIN as _MARGIN  # noqa: F401 (the names of before)
+# ruff: noqa: E402
+
+#: How the semantic level is calibrated: one conformal step per class over all of its rows
+#: through the gate (``"direct"``), or Proposition 1's plug-in level (``"paper"``).
+RULE_NAMES = ("direct", "paper")
+#: What a class gets whose target the gate cannot reach: its CCCP threshold on every row
+#: (``"cccp"``), or Algorithm 1's +inf inside the gate (``"keep"``).
+UNATTAINABLE_NAMES = ("cccp", "keep")
+
+#: The direct rule calibrates a class without the gate when its gated sets would hold more
+#: than this many times its CCCP set entries on the calibration rows. The margin keeps the
+#: choice away from near-ties, where a choice that flips from one calibration set to the next
+#: would cost coverage (docs/math.md, "The fallback").
+SIZE_MARGIN = 1.25
+
+# The modules below read the constants above, so they are imported after them (E402); the
+# private names are those hcp/hierarchical.py had, still importable from here (F401).
+from hcp._gate_bounds import SCREEN_MARGIN as _MARGIN  # noqa: F401
 from hcp._gate_bounds import Float32KL as _Float32KL  # noqa: F401
 from hcp._gate_bounds import float_floor as _float_floor  # noqa: F401
 from hcp._gate_bounds import kl_lower_bound as _kl_lower_bound  # noqa: F401
@@ -20,9 +37,6 @@ from hcp._gate_bounds import xlogx_over as _xlogx_over  # noqa: F401
 from hcp.hierarchical._estimator import HierarchicalConformalClassifier
 from hcp.hierarchical._gate import _gate_passes  # noqa: F401
 from hcp.hierarchical._stages import (  # noqa: F401
-    RULE_NAMES,
-    SIZE_MARGIN,
-    UNATTAINABLE_NAMES,
     _direct_ranks,
     _GeometricStage,
     _NodeGateStage,
@@ -34,6 +48,10 @@ from hcp.hierarchical._stages import (  # noqa: F401
     _warn_fallback,
 )
 from hcp.scores import GEOMETRIC_SCORE_NAMES
+
+# The estimator's home for pickles, documentation and error messages is this package (as it
+# was when hcp/hierarchical.py was one module).
+HierarchicalConformalClassifier.__module__ = __name__
 
 __all__ = ["HierarchicalConformalClassifier", "GEOMETRIC_SCORE_NAMES", "RULE_NAMES",
            "UNATTAINABLE_NAMES", "SIZE_MARGIN"]

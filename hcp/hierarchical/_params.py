@@ -13,7 +13,7 @@ from hcp._validation import (
     check_class_set,
     check_real,
 )
-from hcp.hierarchical._stages import RULE_NAMES, UNATTAINABLE_NAMES
+from hcp.hierarchical import RULE_NAMES, UNATTAINABLE_NAMES
 from hcp.scores import (
     background_mask,
 )

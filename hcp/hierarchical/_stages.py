@@ -10,27 +10,15 @@ import numpy as np
 from hcp._sets import lac_floors
 from hcp.alpha import semantic_alpha
 from hcp.calibration import CalibrationStage, float16_codes
+from hcp.hierarchical import SIZE_MARGIN
 from hcp.quantile import conformal_rank, conformal_ranks, minimum_calibration_size
 from hcp.scores import (
     lac_scores,
 )
 
-__all__ = ["RULE_NAMES", "UNATTAINABLE_NAMES", "SIZE_MARGIN", "_GeometricStage", "_SemanticStage",
-           "_SizeStage", "_NodeGateStage", "_direct_ranks", "_rank_bumps", "_unreached_classes",
-           "_rows_needed", "_warn_fallback"]
+__all__ = ["_GeometricStage", "_SemanticStage", "_SizeStage", "_NodeGateStage", "_direct_ranks",
+           "_rank_bumps", "_unreached_classes", "_rows_needed", "_warn_fallback"]
 
-#: How the semantic level is calibrated: one conformal step per class over all of its rows
-#: through the gate (``"direct"``), or Proposition 1's plug-in level (``"paper"``).
-RULE_NAMES = ("direct", "paper")
-#: What a class gets whose target the gate cannot reach: its CCCP threshold on every row
-#: (``"cccp"``), or Algorithm 1's +inf inside the gate (``"keep"``).
-UNATTAINABLE_NAMES = ("cccp", "keep")
-
-#: The direct rule calibrates a class without the gate when its gated sets would hold more
-#: than this many times its CCCP set entries on the calibration rows. The margin keeps the
-#: choice away from near-ties, where a choice that flips from one calibration set to the next
-#: would cost coverage (docs/math.md, "The fallback").
-SIZE_MARGIN = 1.25
 
 
 class _GeometricStage(CalibrationStage):
