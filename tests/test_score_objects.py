@@ -82,17 +82,17 @@ def test_a_loaded_object_model_has_the_name_and_the_same_sets():
 
 
 class Squared(LabelScore):
-    """A custom score: ``1 - p_y^2`` (the same order as LAC, so the same sets)."""
+    """A custom score: ``1 - p_y^3`` (the same order as LAC, so the same sets)."""
 
     def all_label_scores(self, probabilities):
-        return 1.0 - np.asarray(probabilities, dtype=np.float64) ** 2
+        return 1.0 - np.asarray(probabilities, dtype=np.float64) ** 3
 
 
 def _squared_reference(p_cal, y_cal, p_test, alpha):
-    scores = sorted(1.0 - float(p_cal[i, y_cal[i]]) ** 2 for i in range(len(y_cal)))
+    scores = sorted(1.0 - float(p_cal[i, y_cal[i]]) ** 3 for i in range(len(y_cal)))
     k = int(np.ceil((len(scores) + 1) * (1 - alpha)))
     q = np.inf if k > len(scores) else scores[k - 1]
-    return (1.0 - p_test.astype(np.float64) ** 2) <= q, q
+    return (1.0 - p_test.astype(np.float64) ** 3) <= q, q
 
 
 @pytest.mark.parametrize("cls", ESTIMATORS)

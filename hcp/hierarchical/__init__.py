@@ -13,6 +13,13 @@ whose target the gate cannot reach is calibrated without the gate (``unattainabl
 
 # ruff: noqa: E402
 
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the estimator's parts (its mixins, below) read the estimator's attributes
+    _EstimatorPart = Any
+else:
+    _EstimatorPart = object
+
 #: How the semantic level is calibrated: one conformal step per class over all of its rows
 #: through the gate (``"direct"``), or Proposition 1's plug-in level (``"paper"``).
 RULE_NAMES = ("direct", "paper")

@@ -32,13 +32,9 @@ from hcp.hierarchical._stages import (
     _warn_fallback,
 )
 from hcp.hierarchical._state import SavedStateMixin
-from hcp.persistence import (
-    register,
-)
+from hcp.persistence import register
 from hcp.score_objects import saved_geometric_score
-from hcp.scores import (
-    DEFAULT_EPSILON,
-)
+from hcp.scores import DEFAULT_EPSILON
 
 __all__ = ["HierarchicalConformalClassifier"]
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -14,20 +14,12 @@ from hcp._array_api import (
 )
 from hcp._gate_bounds import SCREEN_MARGIN as _MARGIN
 from hcp._gate_bounds import float_floor as _float_floor
-from hcp._validation import (
-    SUM_TOLERANCE,
-)
+from hcp._validation import SUM_TOLERANCE
+from hcp.hierarchical import _EstimatorPart
 from hcp.score_objects import GeometricScore, geometric_score
-from hcp.scores import (
-    row_sum,
-)
+from hcp.scores import row_sum
 
 __all__ = ["GateMixin", "_gate_passes"]
-
-if TYPE_CHECKING:  # the mixin's methods read the estimator's attributes
-    _Base = Any
-else:
-    _Base = object
 
 
 def _gate_passes(gate: GeometricScore, rows: np.ndarray, rare: np.ndarray,
@@ -48,7 +40,7 @@ def _gate_passes(gate: GeometricScore, rows: np.ndarray, rare: np.ndarray,
     return scores_of(np.zeros(rows.shape[0], dtype=np.int64)) <= np.max(thresholds)
 
 
-class GateMixin(_Base):
+class GateMixin(_EstimatorPart):
     """The geometric gate of :class:`hcp.HierarchicalConformalClassifier`: its score object,
     the node gates of a tree, the builders of the occupied mask."""
 

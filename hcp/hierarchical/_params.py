@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -13,21 +13,14 @@ from hcp._validation import (
     check_class_set,
     check_real,
 )
-from hcp.hierarchical import RULE_NAMES, UNATTAINABLE_NAMES
-from hcp.scores import (
-    background_mask,
-)
+from hcp.hierarchical import RULE_NAMES, UNATTAINABLE_NAMES, _EstimatorPart
+from hcp.scores import background_mask
 from hcp.tree import LabelTree
 
 __all__ = ["ParamsMixin"]
 
-if TYPE_CHECKING:  # the mixin's methods read the estimator's attributes
-    _Base = Any
-else:
-    _Base = object
 
-
-class ParamsMixin(_Base):
+class ParamsMixin(_EstimatorPart):
     """The parameter checks of :class:`hcp.HierarchicalConformalClassifier`."""
 
     def _resolve_occupied_alpha(

@@ -2,21 +2,17 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from hcp.hierarchical import _EstimatorPart
 from hcp.risk import ConformalRiskControl, LossCurves
 
 __all__ = ["ScanGateMixin"]
 
-if TYPE_CHECKING:  # the mixin's methods read the estimator's attributes
-    _Base = Any
-else:
-    _Base = object
 
-
-class ScanGateMixin(_Base):
+class ScanGateMixin(_EstimatorPart):
     """The per-scan gate of :class:`hcp.HierarchicalConformalClassifier`."""
 
     #: Per-scan gate curves given for the next fit (occupied_risk), consumed by it.

@@ -12,13 +12,10 @@ from hcp.alpha import semantic_alpha
 from hcp.calibration import CalibrationStage, float16_codes
 from hcp.hierarchical import SIZE_MARGIN
 from hcp.quantile import conformal_rank, conformal_ranks, minimum_calibration_size
-from hcp.scores import (
-    lac_scores,
-)
+from hcp.scores import lac_scores
 
 __all__ = ["_GeometricStage", "_SemanticStage", "_SizeStage", "_NodeGateStage", "_direct_ranks",
            "_rank_bumps", "_unreached_classes", "_rows_needed", "_warn_fallback"]
-
 
 
 class _GeometricStage(CalibrationStage):

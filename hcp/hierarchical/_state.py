@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
-
 import numpy as np
 
-from hcp._hierarchical_groups import (
-    check_hcp_group_state,
-)
+from hcp._hierarchical_groups import check_hcp_group_state
 from hcp.alpha import semantic_alpha
+from hcp.hierarchical import _EstimatorPart
 from hcp.persistence import (
     LOWEST_LABEL_SCORE,
     check_infinite_where,
@@ -22,13 +19,8 @@ from hcp.quantile import conformal_ranks
 
 __all__ = ["SavedStateMixin"]
 
-if TYPE_CHECKING:  # the mixin's methods read the estimator's attributes
-    _Base = Any
-else:
-    _Base = object
 
-
-class SavedStateMixin(_Base):
+class SavedStateMixin(_EstimatorPart):
     """The loading checks of :class:`hcp.HierarchicalConformalClassifier`."""
 
     @classmethod
