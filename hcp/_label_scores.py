@@ -12,17 +12,6 @@ from hcp._base import ConformalClassifierMixin
 from hcp.score_objects import LabelScore, label_score, saved_label_score
 
 
-def check_score(score: Any, score_params: dict | None) -> LabelScore:
-    """The estimator's score object (validates the name or object and its parameters)."""
-    return label_score(score, score_params)
-
-
-def set_builder(score: LabelScore, thresholds: np.ndarray | float, dtype: np.dtype):
-    """Function ``(block, out=None)`` from probability rows of ``dtype`` to
-    ``{y : score(x, y) <= threshold_y}`` (written into ``out`` when given)."""
-    return score.set_rule(thresholds, dtype)
-
-
 class LabelScoreClassifier(ConformalClassifierMixin):
     """Shared parameters and set building of SCP and CCCP (one label score, thresholds)."""
 

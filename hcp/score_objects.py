@@ -44,6 +44,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from hcp._array_api import foreign_namespace
 from hcp._gate_bounds import Float32KL, kl_mass_floor
 from hcp._sets import FloorComparison, lac_floors
 from hcp._validation import check_score_params
@@ -53,6 +54,7 @@ from hcp.scores import (
     DEFAULT_EPSILON,
     GEOMETRIC_SCORE_NAMES,
     LABEL_SCORES,
+    _kl_scores,
     aps_scores,
     kl_scores,
     lac_scores,
@@ -282,6 +284,11 @@ class GeometricScore:
         scores and ignored by the others)."""
         raise NotImplementedError(f"{type(self).__name__}: define scores")
 
+    def scorer(self, n_classes: int, background: np.ndarray, epsilon: float) -> Any:
+        """:meth:`scores` with the background classes (indices) and ε bound and checked once:
+        a picklable ``f(rows, labels=None)`` for scoring block after block (the same values)."""
+        return _CheckedScores(self, background, epsilon)
+
     def lowest(self, n_classes: int, epsilon: float) -> float:
         """A value no score of rows summing to 1 falls below (checks saved thresholds)."""
         return LOWEST_LABEL_SCORE
@@ -325,6 +332,30 @@ class GeometricScore:
         return hash(type(self))
 
 
+class _CheckedScores:
+    """A geometric score with its background and ε bound (each call checked by ``scores``)."""
+
+    def __init__(self, score: GeometricScore, background: np.ndarray, epsilon: float):
+        self.score, self.background, self.epsilon = score, background, epsilon
+
+    def __call__(self, rows: Any, labels: Any = None) -> np.ndarray:
+        return self.score.scores(rows, labels, empty_class=self.background, epsilon=self.epsilon)
+
+
+class _KLScores:
+    """The KL score of numpy rows with its background and ``log(1/ε)`` resolved (the float64
+    arithmetic of :func:`hcp.scores.kl_scores`, without its argument checks per block)."""
+
+    def __init__(self, background: np.ndarray, epsilon: float):
+        self.background, self.epsilon = background, epsilon
+        self.log_inverse_epsilon = -np.log(epsilon)
+
+    def __call__(self, rows: Any, labels: Any = None) -> np.ndarray:
+        if foreign_namespace(rows) is not None:
+            return kl_scores(rows, self.background, self.epsilon)
+        return _kl_scores(np.asarray(rows), self.background, self.log_inverse_epsilon)
+
+
 class _BackgroundMass:
     """The occupied score's estimate: the background mass (the score is ``1 - (other
     mass)``, within the row-sum tolerance of it)."""
@@ -353,6 +384,10 @@ class KL(GeometricScore):
     def lowest(self, n_classes, epsilon):
         # KL(p || r) >= -log(sum r) (Gibbs), with r = epsilon on the background, 1 elsewhere
         return -math.log(n_classes * max(float(epsilon), 1.0)) - 1.0
+
+    def scorer(self, n_classes, background, epsilon):
+        KL().scores(np.zeros((0, n_classes)), empty_class=background, epsilon=epsilon)  # checks
+        return _KLScores(np.asarray(background), float(epsilon))
 
     def mass_floor(self, limit, n_background, n_other, tolerance, epsilon):
         return kl_mass_floor(limit, n_background, n_other, tolerance, math.log(epsilon))

@@ -75,15 +75,20 @@ class GateMixin(_EstimatorPart):
         """The geometric score object of ``geometric_score`` (a name or an object)."""
         return geometric_score(self.geometric_score)
 
-    def _geometric_scores_of_labels(self, probabilities: np.ndarray, labels: np.ndarray):
-        return self._gate().scores(probabilities, labels,
-                                   empty_class=np.flatnonzero(self.background_),
-                                   epsilon=self.epsilon)
+    def _gate_scorer(self) -> Any:
+        """The gate's scores of rows (``f(rows, labels=None)``), bound to this model's
+        background classes and ε once."""
+        return self._gate().scorer(self.n_classes_, np.flatnonzero(self.background_),
+                                   float(self.epsilon))
+
+    def _geometric_scores_of_labels(self, probabilities: np.ndarray,
+                                    labels: np.ndarray) -> np.ndarray:
+        """The gate's float64 scores of rows, for their labels (a per-class score) or not."""
+        return self._gate_scorer()(probabilities, labels)
 
     def _label_free_scores(self, probabilities: np.ndarray) -> np.ndarray:
-        return self._gate().scores(probabilities, None,
-                                   empty_class=np.flatnonzero(self.background_),
-                                   epsilon=self.epsilon)
+        """The float64 scores of a label-free gate: the exact decisions' reference."""
+        return self._gate_scorer()(probabilities)
 
     def _occupied_builder(self, dtype: np.dtype, xp: Any = None, device: Any = None):
         """Function from probability rows of ``dtype`` to the predicted-occupied mask: numpy
@@ -127,6 +132,7 @@ class GateMixin(_EstimatorPart):
         if xp is not None:
             return self._device_gate(gate, limit, floor, dtype, xp, device)
         floor_in_dtype = _float_floor(floor, dtype) if n_background == 1 else None
+        exact = self._gate_scorer()
         estimate = gate.estimate(self.n_classes_, background, float(self.epsilon), tolerance)
 
         def occupied(block: np.ndarray) -> np.ndarray:
@@ -151,7 +157,7 @@ class GateMixin(_EstimatorPart):
                 left = ~sure_in
             result[unsure[sure_in]] = True
             if left.any():
-                result[unsure[left]] = self._label_free_scores(rows[left]) <= limit
+                result[unsure[left]] = exact(rows[left]) <= limit
             return result
 
         return occupied
@@ -169,6 +175,7 @@ class GateMixin(_EstimatorPart):
         background = from_numpy(np.flatnonzero(self.background_), xp, device)
         others = from_numpy(np.flatnonzero(~self.background_), xp, device)
         epsilon = float(self.epsilon)
+        exact = self._gate_scorer()
 
         def occupied(block):
             mass = xp.sum(xp.take(block, background, axis=1), axis=1, dtype=xp.float64)
@@ -179,7 +186,7 @@ class GateMixin(_EstimatorPart):
             candidates = xp.take(block, rows, axis=0)
             scores = gate.device_scores(xp.astype(candidates, xp.float64), background, others,
                                         epsilon, xp)
-            decided = screened_at_most(candidates, scores, limit, self._label_free_scores, xp)
+            decided = screened_at_most(candidates, scores, limit, exact, xp)
             return scatter_rows(result, rows, decided, xp)
 
         return occupied

@@ -29,6 +29,7 @@ class _GeometricStage(CalibrationStage):
         self.n_groups = model.rare_classes_.shape[0]
         self.position = np.full(model.n_classes_, -1, dtype=np.int64)
         self.position[model.rare_classes_] = np.arange(self.n_groups)
+        self.scorer = model._gate_scorer()  # picklable, checked once
 
     def _rows(self, labels: np.ndarray) -> np.ndarray:
         """The rows labelled with a rare class."""
@@ -44,7 +45,7 @@ class _GeometricStage(CalibrationStage):
     def score_rows(self, probabilities, labels):
         rows = self._rows(labels)
         groups = self.position[labels[rows]]
-        scores = self.model._geometric_scores_of_labels(probabilities[rows], labels[rows])
+        scores = self.scorer(probabilities[rows], labels[rows])
         return scores, groups, None
 
     def label_mask(self):
