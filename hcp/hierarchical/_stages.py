@@ -7,9 +7,10 @@ from typing import Any
 
 import numpy as np
 
+from hcp._array_api import device_of, foreign_namespace, from_numpy, numpy_dtype, to_numpy
 from hcp._sets import lac_floors
 from hcp.alpha import semantic_alpha
-from hcp.calibration import CalibrationStage, float16_codes
+from hcp.calibration import CalibrationStage, float16_codes, group_counts
 from hcp.hierarchical import SIZE_MARGIN
 from hcp.quantile import conformal_rank, conformal_ranks, minimum_calibration_size
 from hcp.scores import lac_scores
@@ -42,7 +43,17 @@ class _GeometricStage(CalibrationStage):
             wanted |= labels == y
         return np.flatnonzero(wanted)
 
+    #: Device rows: the rare classes' few rows are picked where they live and scored on the
+    #: host, so the thresholds are the numpy path's to the last bit.
+    any_namespace = True
+
     def score_rows(self, probabilities, labels):
+        xp = foreign_namespace(probabilities)
+        if xp is not None:
+            position = from_numpy(self.position, xp, device_of(labels))
+            picked = xp.nonzero(xp.take(position, labels) >= 0)[0]
+            probabilities = to_numpy(xp.take(probabilities, picked, axis=0))
+            labels = to_numpy(xp.take(labels, picked))
         rows = self._rows(labels)
         groups = self.position[labels[rows]]
         scores = self.scorer(probabilities[rows], labels[rows])
@@ -92,6 +103,8 @@ class _SemanticStage(CalibrationStage):
         self.n_groups = model.n_classes_ * (2 if self.with_fallback else 1)
         self.tally_size = model.n_classes_
         self.occupied_of: dict = {}  # occupied-mask functions per input dtype
+        # Device rows are scored where they live, except through a tree's node gates.
+        self.any_namespace = not model.gated_nodes_.size
 
     def _with_fallback_rows(self, scores, row_labels, occupied):
         """Gated scores in groups ``y``; with the fallback, every score again in ``K + y``."""
@@ -120,10 +133,32 @@ class _SemanticStage(CalibrationStage):
         return ~self.model.background_
 
     def score_rows(self, probabilities, labels):
+        xp = foreign_namespace(probabilities)
+        if xp is not None:
+            return self._device_rows(probabilities, labels, xp)
         block, row_labels, occupied, misses = self._gated(probabilities, labels)
         scores, groups = self._with_fallback_rows(lac_scores(block, row_labels), row_labels,
                                                   occupied)
         return scores, groups, misses
+
+    def _device_rows(self, probabilities, labels, xp):
+        """:meth:`score_rows` of device rows, on the device: the gate's device builder and
+        LAC scores ``1 - p_y`` (one correctly rounded subtraction, exact anywhere)."""
+        model = self.model
+        device = device_of(probabilities)
+        background = from_numpy(model.background_, xp, device)
+        rows = xp.nonzero(~xp.take(background, labels))[0]
+        block = xp.take(probabilities, rows, axis=0)
+        row_labels = xp.take(labels, rows)
+        dtype = numpy_dtype(xp, probabilities.dtype)
+        occupied = model._occupied_builder(dtype, xp, device)(block)
+        misses = group_counts(row_labels[~occupied], int(rows.shape[0]), model.n_classes_)
+        if not self.with_fallback:
+            hits = row_labels[occupied]
+            return lac_scores(block[occupied], hits), hits, misses
+        scores = lac_scores(block, row_labels)
+        return (xp.concat([scores[occupied], scores]),
+                xp.concat([row_labels[occupied], row_labels + model.n_classes_]), misses)
 
     def code_rows(self, probabilities, labels):
         if probabilities.dtype != np.float16:
@@ -238,6 +273,7 @@ class _SizeStage(CalibrationStage):
         self.fallback = semantic.fallback_thresholds
         self.occupied_of: dict = {}
         self.floors: dict = {}
+        self.any_namespace = not model.gated_nodes_.size  # as the semantic stage
 
     def _floors(self, dtype):
         if dtype not in self.floors:
@@ -259,6 +295,9 @@ class _SizeStage(CalibrationStage):
         return columns >= floor_bits.astype(np.uint16)[None, :]
 
     def score_rows(self, probabilities, labels):
+        xp = foreign_namespace(probabilities)
+        if xp is not None:
+            return self._device_rows(probabilities, xp)
         k = self.model.n_classes_
         gated_floors, cccp_floors = self._floors(probabilities.dtype)
         columns = probabilities[:, self.classes]
@@ -278,6 +317,22 @@ class _SizeStage(CalibrationStage):
                 path = self.model._path_passes(np.asarray(probabilities[kept]))
                 inside = inside & path[:, self.classes]
             tally[self.classes] = count(inside)
+        return np.empty(0), None, tally
+
+    def _device_rows(self, probabilities, xp):
+        """The size tally of device rows, counted on the device (the same counts)."""
+        k = self.model.n_classes_
+        device = device_of(probabilities)
+        dtype = numpy_dtype(xp, probabilities.dtype)
+        gated_floors, cccp_floors = (from_numpy(f, xp, device)[None, :]
+                                     for f in self._floors(dtype))
+        occupied = self.model._occupied_builder(dtype, xp, device)(probabilities)
+        columns = xp.take(probabilities, from_numpy(self.classes, xp, device), axis=1)
+        inside = (columns >= gated_floors) & occupied[:, None]
+        tally = np.zeros(2 * k, dtype=np.int64)
+        tally[self.classes] = to_numpy(xp.sum(xp.astype(inside, xp.int64), axis=0))
+        tally[k + self.classes] = to_numpy(
+            xp.sum(xp.astype(columns >= cccp_floors, xp.int64), axis=0))
         return np.empty(0), None, tally
 
     def ranks(self, counts, tally):
