@@ -30,7 +30,8 @@ from hcp._validation import (
 )
 from hcp.class_conditional import ClassConditionalConformalClassifier
 from hcp.hierarchical import GEOMETRIC_SCORE_NAMES, HierarchicalConformalClassifier
-from hcp.scores import DEFAULT_EPSILON, background_mask, kl_scores, occupied_scores
+from hcp.score_objects import geometric_score as gate_score
+from hcp.scores import DEFAULT_EPSILON, background_mask
 
 __all__ = ["gate_headroom", "geometric_tradeoff", "geometry_scores", "plot_gate_headroom",
            "plot_geometric_tradeoff", "DEFAULT_HEADROOM_ALPHAS"]
@@ -196,7 +197,7 @@ def gate_headroom(
         The gate's error rates to sweep (each in (0, 1)).
     empty_class : int or collection of int
         Background class(es).
-    geometric_score : {"kl", "lac", "occupied"}
+    geometric_score : {"kl", "lac", "occupied"} or hcp.score_objects.GeometricScore
         The gate's score.
     epsilon : float
         ε of the KL reference.
@@ -239,9 +240,7 @@ def gate_headroom(
     levels = [check_alpha(a, f"occupied_alpha[{i}]") for i, a in enumerate(occupied_alpha)]
     if not levels:
         raise ValueError("occupied_alpha: expected at least one occupied error rate, got none")
-    if geometric_score not in GEOMETRIC_SCORE_NAMES:
-        raise ValueError(f"geometric_score: unknown score {geometric_score!r}; choose one of "
-                         f"{list(GEOMETRIC_SCORE_NAMES)}")
+    score = gate_score(geometric_score)
     cccp = ClassConditionalConformalClassifier(alpha=alphas).fit(p, y)
     entries = cccp.predict_set(p)[:, ~background].sum(axis=1)
     total_entries = int(entries.sum())
@@ -268,15 +267,18 @@ def gate_headroom(
     empty_rows = background[y]
     auc = {}
     background_classes = np.flatnonzero(background)
-    label_free = None
-    if geometric_score == "kl":
-        label_free = -kl_scores(p, background_classes, epsilon)
-    elif geometric_score == "occupied":
-        label_free = -occupied_scores(p, background_classes)
+    options: dict[str, Any] = {"empty_class": background_classes, "epsilon": epsilon}
+    label_free = None if score.per_class else -score.scores(p, **options)
     for c in rare.tolist():
         mine = y == c
-        # negated scores: high = "looks occupied"; the class score 1 - p_y negates to p_y
-        geometric = p[:, c].astype(np.float64) if label_free is None else label_free
+        # negated scores: high = "looks occupied"; a floor score (the class score 1 - p_y)
+        # ranks rows as p_y does, which is taken as it is (no rounding of 1 - p_y)
+        if label_free is not None:
+            geometric = label_free
+        elif score.floors(np.zeros(1), np.float64) is not None:
+            geometric = p[:, c].astype(np.float64)
+        else:
+            geometric = -score.scores(p, np.full(p.shape[0], c), **options)
         auc[c] = {"geometric": _auc(geometric[mine], geometric[empty_rows]),
                   "probability": _auc(p[mine, c].astype(np.float64),
                                       p[empty_rows, c].astype(np.float64))}
