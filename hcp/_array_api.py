@@ -24,9 +24,10 @@ Exactness. The numpy path defines every decision; the device path reproduces it 
 The fitted state (thresholds, counts) stays numpy float64 on the host, so a model fitted on a
 GPU saves to the same JSON and predicts the same sets on numpy input.
 
-CPU tensors. A torch tensor of float16/32/64 on the CPU is read as a numpy array sharing its
-memory and takes the numpy path; results come back as tensors (see
-:data:`CPU_TENSORS_ON_HOST`).
+CPU tensors. By default a torch tensor of float16/32/64 on the CPU is read as a numpy array
+sharing its memory and takes the numpy path; results come back as tensors. The setting
+``hcp.config_context(cpu_tensors="torch")`` sends CPU tensors through the device code instead
+(:mod:`hcp.config`).
 """
 
 from __future__ import annotations
@@ -35,8 +36,11 @@ from typing import Any
 
 import numpy as np
 
+from hcp.config import get_config
+
 __all__ = [
     "foreign_namespace",
+    "namespace_of",
     "to_numpy",
     "from_numpy",
     "numpy_dtype",
@@ -110,22 +114,13 @@ def foreign_namespace(*arrays: Any) -> Any:
     return None
 
 
-#: CPU torch tensors of float16/32/64 take the numpy path, through a view of their memory,
-#: and results come back as tensors sharing numpy's memory. On a CPU the numpy path is the
-#: faster one and does not depend on torch's intra-op threads, whose per-operation barriers
-#: stall when another process holds a core (``benchmarks/bench_core.py --device cpu``: HCP
-#: ``predict_set`` on a 2M-voxel volume took 6.2 s at torch's default 2 threads beside a
-#: busy process, 0.36 s at 1 thread, 0.08 s through numpy). Tests set it to False to run the
-#: device code on CPU tensors.
-CPU_TENSORS_ON_HOST = True
-
 _HOST_TORCH_DTYPES = ("torch.float16", "torch.float32", "torch.float64")
 
 
 def host_view(array: Any) -> np.ndarray | None:
     """A CPU torch tensor of a numpy float dtype as a numpy array sharing its memory, else
-    None (see :data:`CPU_TENSORS_ON_HOST`)."""
-    if not CPU_TENSORS_ON_HOST:
+    None (also None under ``hcp.config_context(cpu_tensors="torch")``, see :mod:`hcp.config`)."""
+    if get_config()["cpu_tensors"] != "numpy":
         return None
     import array_api_compat
 
@@ -133,6 +128,27 @@ def host_view(array: Any) -> np.ndarray | None:
             or str(array.dtype) not in _HOST_TORCH_DTYPES):
         return None
     return array.detach().resolve_neg().numpy()
+
+
+def namespace_of(array: Any) -> Any:
+    """The Array API namespace an algorithm written once runs in for ``array``: the array's own
+    (torch, array-api-strict, …), or numpy's through :mod:`array_api_compat` (which gives numpy
+    1.x the standard's names, ``isdtype``, ``astype``, ``permute_dims``, ``bool``, and returns
+    plain numpy arrays), as scikit-learn's ``get_namespace`` does.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> xp = namespace_of(np.zeros(2))
+    >>> type(xp.astype(np.zeros(2), xp.int64)).__name__
+    'ndarray'
+    """
+    xp = foreign_namespace(array)
+    if xp is not None:
+        return xp
+    import array_api_compat.numpy
+
+    return array_api_compat.numpy
 
 
 def as_host(value: Any) -> Any:
@@ -255,14 +271,13 @@ def device_labels(labels: Any, n_classes: int, n_rows: int, xp: Any, device: Any
 
 
 # -- exact order statistics on the device -------------------------------------------------
-def group_counts_on_device(groups: Any, n_rows: int, n_groups: int, xp: Any) -> np.ndarray:
-    """Rows per group (negative groups ignored; ``None``: all rows in group 0), on the host."""
+def sorted_group_counts(groups: Any, n_groups: int) -> np.ndarray:
+    """Rows per group of an Array API array of groups (negative groups not counted), counted
+    where it lives by one sort and two searches; the counts come back as numpy int64."""
     counts = np.zeros(n_groups, dtype=np.int64)
-    if groups is None:
-        counts[0] = n_rows
-        return counts
     if groups.shape[0] == 0:
         return counts
+    xp = foreign_namespace(groups)
     ids = xp.arange(n_groups, dtype=groups.dtype, device=device_of(groups))
     sorted_groups = xp.sort(groups)
     right = xp.searchsorted(sorted_groups, ids, side="right")
@@ -270,12 +285,12 @@ def group_counts_on_device(groups: Any, n_rows: int, n_groups: int, xp: Any) -> 
     return to_numpy(right - left).astype(np.int64)
 
 
-def kth_smallest_by_group_on_device(scores: Any, groups: Any, ranks: np.ndarray,
-                                    n_groups: int, counts: np.ndarray, xp: Any) -> np.ndarray:
-    """:func:`hcp.quantile.kth_smallest_by_group` for device scores: the same float64 values.
-
-    One stable sort by score, one stable sort by group, one gather of the wanted positions.
-    """
+def sorted_kth_smallest_by_group(scores: Any, groups: Any, ranks: np.ndarray, n_groups: int,
+                                 counts: np.ndarray) -> np.ndarray:
+    """:func:`hcp.quantile.kth_smallest_by_group` of an Array API array of scores, where it
+    lives: the same float64 values, by one stable sort by score, one stable sort by group and
+    one gather of the wanted positions."""
+    xp = foreign_namespace(scores)
     ranks = np.asarray(ranks, dtype=np.int64)
     result = np.full(n_groups, np.nan)
     if n_groups == 0:

@@ -19,7 +19,6 @@ from hcp._array_api import (
     device_probabilities,
     foreign_namespace,
     from_numpy,
-    host_fallback,
     host_view,
     numpy_dtype,
     to_numpy,
@@ -42,7 +41,7 @@ from hcp._validation import (
     map_labels,
     validated_blocks,
 )
-from hcp.calibration import run_stages, run_stages_on_device
+from hcp.calibration import CalibrationPlan, run_stages
 from hcp.quantile import coverage_lower_bounds
 
 
@@ -50,8 +49,9 @@ class ConformalClassifierMixin(BaseEstimator):
     """Base of the conformal classifiers: validation, label mapping, ``predict``, persistence.
 
     Subclasses define ``_stages(n_classes)`` (their calibration, see :mod:`hcp.calibration`),
-    ``_set_builder(dtype)`` (returns a function ``(block, out=None)`` from a block of
-    probability rows to its sets, written into ``out`` when given)
+    ``_set_builder(dtype, xp=None, device=None)`` (returns a function ``(block, out=None)``
+    from a block of probability rows to its sets, written into ``out`` when given; with
+    ``xp``, a function of blocks of that namespace on ``device``)
     and ``_fitted_attributes``.
     """
 
@@ -88,21 +88,28 @@ class ConformalClassifierMixin(BaseEstimator):
             )
 
     def _map_blocks(self, X: Any, builder_name: str, width: int | None) -> Any:
-        """Apply a per-block function (built once per call) to validated row blocks."""
+        """Apply a per-block function (built once per call by ``builder_name(dtype, xp,
+        device)``) to validated row blocks: numpy rows (a CPU tensor read through numpy, see
+        :mod:`hcp.config`, gives its result as a tensor) or an Array API array on its device,
+        in blocks checked where they live."""
         self._check_fitted()
         raw, name = self._raw_probabilities(X)
         xp = foreign_namespace(raw)
-        if xp is not None:
-            host = host_view(raw)
-            if host is None:
-                return self._map_on_device(raw, name, builder_name, xp)
-            # a CPU tensor: the numpy path on its memory, the sets as a tensor (no copy)
-            return xp.asarray(self._map_blocks_on_host(host, name, builder_name, width))
-        return self._map_blocks_on_host(raw, name, builder_name, width)
-
-    def _map_blocks_on_host(self, raw: Any, name: str, builder_name: str,
-                            width: int | None) -> np.ndarray:
-        probabilities = as_probability_array(raw, name)
+        host = None if xp is None else host_view(raw)
+        if xp is not None and host is None:
+            probabilities = self._device_input(raw, name, xp)
+            device = device_of(probabilities)
+            build = getattr(self, builder_name)(numpy_dtype(xp, probabilities.dtype), xp, device)
+            n_rows, step = probabilities.shape[0], block_rows_for(device)
+            parts = []
+            for start in range(0, n_rows, step):
+                block = contiguous(probabilities[start : min(start + step, n_rows), :])
+                check_device_values(block, xp, name, offset=start)
+                parts.append(build(block))
+            if not parts:
+                return build(probabilities)
+            return parts[0] if len(parts) == 1 else xp.concat(parts, axis=0)
+        probabilities = as_probability_array(raw if host is None else host, name)
         check_n_classes(probabilities, self.n_classes_, name)
         build = getattr(self, builder_name)(probabilities.dtype)
         shape = (probabilities.shape[0],) if width is None else (probabilities.shape[0], width)
@@ -112,7 +119,8 @@ class ConformalClassifierMixin(BaseEstimator):
                 out[rows] = build(block)
             else:  # set builders write their block of sets in place
                 build(block, out[rows])
-        return out
+        # a CPU tensor: the numpy path on its memory, the result as a tensor (no copy)
+        return out if xp is None else xp.asarray(out)
 
     # -- fit / predict ---------------------------------------------------------------------
     def _check_params(self, n_classes: int) -> dict[str, Any]:
@@ -120,9 +128,33 @@ class ConformalClassifierMixin(BaseEstimator):
         fitted attributes they determine before any data is seen."""
         return {}
 
+    def check_params(self, n_classes: int) -> dict[str, Any]:
+        """Check every parameter for data of ``n_classes`` classes — the one check, run when
+        a fit starts and when a file is loaded — and return the fitted attributes the
+        parameters determine before any data is seen (e.g. CCCP's per-class ``alpha_``).
+
+        Examples
+        --------
+        >>> import hcp
+        >>> hcp.ClassConditionalConformalClassifier(alpha=0.2).check_params(3)["alpha_"].tolist()
+        [0.2, 0.2, 0.2]
+        """
+        return self._check_params(n_classes)
+
+    def check_saved_state(self, fitted: dict, derived: dict) -> None:
+        """Check the fitted attributes read from a file (``fitted``, completed in place with
+        their typed values) against each other and against what the parameters determine
+        (``derived``, from :meth:`check_params`); a problem is a ``ValueError`` naming the
+        field (see :mod:`hcp.persistence`)."""
+        self._check_fitted_state(fitted, derived)
+
+    def _check_fitted_state(self, fitted: dict, derived: dict) -> None:
+        """:meth:`check_saved_state` of an estimator (each defines its own)."""
+        raise NotImplementedError
+
     def _start_fit(self, n_classes: int) -> None:
         """Check the parameters and reset the learned state."""
-        derived = self._check_params(n_classes)
+        derived = self.check_params(n_classes)
         self.n_classes_ = n_classes
         self.classes_ = (
             np.arange(n_classes) if self.estimator is None else np.asarray(self.estimator.classes_)
@@ -151,22 +183,40 @@ class ConformalClassifierMixin(BaseEstimator):
         if groups is not None:
             return self._fit_groups(X, y, groups)
         raw, name = self._raw_probabilities(X)
-        xp = foreign_namespace(raw)
-        if xp is not None:
-            host = host_view(raw)
-            if host is None:
-                self._fit_on_device(raw, y, name, xp)
-                self._clear_groups()
-                return self
-            raw, y = host, as_host(y)
-        probabilities = as_probability_array(raw, name)
-        labels = self._label_indices(y, probabilities.shape[1], probabilities.shape[0])
-        check_calibration_rows(labels.shape[0], name)
-        self._start_fit(probabilities.shape[1])
-        self.n_calibration_ = int(labels.shape[0])
-        run_stages(self._stages(probabilities.shape[1]), probabilities, labels, name)
-        self._clear_groups()
+        probabilities, labels = self._calibration_rows(raw, y, name)
+        n_rows, n_classes = (int(n) for n in probabilities.shape)
+        check_calibration_rows(n_rows, name)
+        plan = self.calibration_plan(n_classes)
+        plan.set_rows(n_rows)
+        run_stages(plan, probabilities, labels, name)
+        plan.done()
         return self
+
+    def calibration_plan(self, n_classes: int,
+                         group_values: np.ndarray | None = None) -> CalibrationPlan:
+        """The calibration ``fit``, ``fit_streaming`` and ``fit_dask`` run
+        (:class:`hcp.calibration.CalibrationPlan`): making it checks the parameters and resets
+        the learned state for data of ``n_classes`` classes (and sorted Mondrian
+        ``group_values``, whose rows' labels are then ``label + K * position`` codes)."""
+        return CalibrationPlan(self, n_classes, group_values)
+
+    def _calibration_rows(self, raw: Any, y: Any, name: str) -> tuple[Any, Any]:
+        """The probabilities (values checked later, block by block) and label indices of
+        ``fit``: numpy arrays, or for an Array API array (not read through numpy, see
+        :mod:`hcp.config`) arrays of its namespace on its device, checked there."""
+        xp = foreign_namespace(raw)
+        host = None if xp is None else host_view(raw)
+        if xp is None or host is not None:
+            probabilities = as_probability_array(raw if host is None else host, name)
+            n_rows, n_classes = probabilities.shape
+            return probabilities, self._label_indices(as_host(y), n_classes, n_rows)
+        probabilities = device_probabilities(raw, xp, name)
+        n_rows, n_classes = probabilities.shape
+        device = device_of(probabilities)
+        if self.estimator is None:
+            return probabilities, device_labels(y, n_classes, n_rows, xp, device)
+        labels = self._label_indices(as_host(y), n_classes, n_rows)
+        return probabilities, from_numpy(labels, xp, device)
 
     # -- groups (Mondrian), see hcp._groups ------------------------------------------------
     _supports_groups: bool = False
@@ -186,28 +236,26 @@ class ConformalClassifierMixin(BaseEstimator):
         n_rows, n_classes = probabilities.shape
         labels = self._label_indices(y, n_classes, n_rows)
         values, positions = np.unique(check_groups(groups, n_rows), return_inverse=True)
-        self._start_fit(n_classes)
-        self.n_calibration_ = int(n_rows)
-        self.group_values_ = values
-        stages = self._grouped_stages(n_classes, values.shape[0])
+        plan = self.calibration_plan(n_classes, values)
+        plan.set_rows(n_rows)
         codes = group_codes(labels, positions.reshape(-1), n_classes)
-        run_stages(stages, probabilities, codes, name)
-        return self
+        run_stages(plan, probabilities, codes, name)
+        return plan.done()
 
     def _grouped_stages(self, n_classes: int, n_user_groups: int):
         """The calibration stages with groups: each stage behind :class:`GroupedStage`
         (HCP runs its own, see :mod:`hcp._hierarchical_groups`); the stages read
         ``label + K * group position`` codes."""
-        return [GroupedStage(stage, n_classes, n_user_groups, self._finish_groups)
+        return [GroupedStage(stage, n_classes, n_user_groups, self._group_attributes)
                 for stage in self._stages(n_classes)]
 
-    def _finish_groups(self, thresholds: np.ndarray, counts: np.ndarray,
-                       fallback: np.ndarray) -> None:
-        """Store the (own group, user group) thresholds, counts and fallback mask."""
-        self.group_thresholds_ = thresholds
-        self.group_counts_ = counts
-        self.group_fallback_ = fallback
+    def _group_attributes(self, thresholds: np.ndarray, counts: np.ndarray,
+                          fallback: np.ndarray) -> dict[str, Any]:
+        """The (own group, user group) thresholds, counts and fallback mask (and one warning
+        naming the cells that fell back)."""
         warn_fallback(type(self).__name__, fallback, counts, self.group_values_)
+        return {"group_thresholds_": thresholds, "group_counts_": counts,
+                "group_fallback_": fallback}
 
     def _check_groups_at_predict(self, groups: Any) -> bool:
         """Whether this call uses groups (and that it agrees with how the model was fitted)."""
@@ -383,46 +431,6 @@ class ConformalClassifierMixin(BaseEstimator):
             )
         return device_probabilities(raw, xp, name, check_values=False)
 
-    def _fit_on_device(self, raw: Any, y: Any, name: str, xp: Any) -> ConformalClassifierMixin:
-        probabilities = device_probabilities(raw, xp, name)
-        n_rows, n_classes = probabilities.shape
-        device = device_of(probabilities)
-        if self.estimator is None:
-            labels = device_labels(y, n_classes, n_rows, xp, device)
-        else:
-            host_y = as_host(y)
-            labels = from_numpy(self._label_indices(host_y, n_classes, n_rows), xp, device)
-        check_calibration_rows(n_rows, name)
-        self._start_fit(n_classes)
-        self.n_calibration_ = int(n_rows)
-        run_stages_on_device(self._stages(n_classes), probabilities, labels, xp)
-        return self
-
-    def _device_builder(self, builder_name: str, np_dtype: np.dtype, xp: Any, device: Any):
-        """Block function on device arrays: the estimator's own device version of
-        ``builder_name`` if it has one (``_set_builder_on_device`` …), else the numpy
-        builder through the host."""
-        own = getattr(self, f"{builder_name}_on_device", None)
-        if own is not None:
-            return own(np_dtype, xp, device)
-        return host_fallback(getattr(self, builder_name)(np_dtype), xp, device)
-
-    def _map_on_device(self, raw: Any, name: str, builder_name: str, xp: Any) -> Any:
-        probabilities = self._device_input(raw, name, xp)
-        device = device_of(probabilities)
-        build = self._device_builder(
-            builder_name, numpy_dtype(xp, probabilities.dtype), xp, device
-        )
-        n_rows, step = probabilities.shape[0], block_rows_for(device)
-        parts = []
-        for start in range(0, n_rows, step):
-            block = contiguous(probabilities[start : min(start + step, n_rows), :])
-            check_device_values(block, xp, name, offset=start)
-            parts.append(build(block))
-        if not parts:
-            return build(probabilities)
-        return parts[0] if len(parts) == 1 else xp.concat(parts, axis=0)
-
     # -- persistence -------------------------------------------------------------------------
     @classmethod
     def _legacy_fitted(cls, fitted: dict, version: int, params: dict) -> dict:
@@ -430,6 +438,20 @@ class ConformalClassifierMixin(BaseEstimator):
         what that version did not store (see :mod:`hcp.persistence`), given its JSON ``params``
         object; nothing by default."""
         return fitted
+
+    def saved_params(self) -> dict[str, Any]:
+        """The constructor parameters a saved file holds (all but ``estimator``), in the form
+        JSON can hold: a score object becomes its name and parameters (a custom one, which has
+        no name, is refused with a ``ValueError``).
+
+        Examples
+        --------
+        >>> import hcp
+        >>> from hcp.score_objects import RAPS
+        >>> hcp.SplitConformalClassifier(score=RAPS(penalty=0.1)).saved_params()
+        {'alpha': 0.1, 'score': 'raps', 'score_params': {'penalty': 0.1}}
+        """
+        return {k: v for k, v in self.get_params(deep=False).items() if k != "estimator"}
 
     def to_json(self) -> str:
         """Serialize parameters and fitted state to JSON (no pickle; ``estimator`` is not saved).

@@ -123,9 +123,6 @@ class GroupedStage(CalibrationStage):
         coded = self.base.code_rows(probabilities, decoded)
         return None if coded is None else self._split(coded, labels)
 
-    def score_rows_on_device(self, probabilities, labels, xp):  # pragma: no cover
-        raise RuntimeError("GroupedStage: groups are calibrated on the host")
-
     def _cells(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         split = self.n_base * self.n_user_groups
         return values[:split].reshape(self.n_base, self.n_user_groups), values[split:]
@@ -142,9 +139,9 @@ class GroupedStage(CalibrationStage):
         cell_counts, pooled_counts = self._cells(np.asarray(counts, dtype=np.int64))
         ranks = self._cells(self.ranks(counts, tally))[0]
         fallback = (ranks > cell_counts) & (ranks > 0)
-        self.base.finish(pooled_thresholds, pooled_counts, tally)
+        pooled = self.base.finish(pooled_thresholds, pooled_counts, tally) or {}
         used = np.where(fallback, pooled_thresholds[:, None], cell_thresholds)
-        self.finish_groups(used, cell_counts.copy(), fallback)
+        return {**pooled, **self.finish_groups(used, cell_counts.copy(), fallback)}
 
 
 def warn_fallback(estimator: str, fallback: np.ndarray, counts: np.ndarray,

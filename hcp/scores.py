@@ -21,14 +21,19 @@ itself (:func:`score_uniforms`), so they keep both properties too.
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from hcp._array_api import foreign_namespace, on_host
-from hcp._validation import check_class_set, check_integer, check_real
+from hcp._array_api import foreign_namespace, on_host, take_labels
+from hcp._validation import (
+    BLOCK_ROWS,
+    check_class_set,
+    check_integer,
+    check_random_state,
+    check_real,
+)
 
 __all__ = [
     "DEFAULT_EPSILON",
@@ -51,9 +56,6 @@ __all__ = [
 #: ε = 1 ranks by entropy alone. 1e-3 keeps both terms on comparable scales for softmax outputs:
 #: log(1/ε) ≈ 6.9 against an entropy of at most log K ≈ 3 for K = 20.
 DEFAULT_EPSILON = 1e-3
-
-_BLOCK_ROWS = 16384
-
 
 def _as_float64(probabilities: Any) -> np.ndarray:
     return np.asarray(probabilities).astype(np.float64, copy=False)
@@ -92,11 +94,13 @@ def lac_scores(probabilities: Any, labels: Any = None) -> np.ndarray:
     >>> lac_scores([[0.7, 0.3]], [1]).tolist()
     [0.7]
     """
-    if foreign_namespace(probabilities) is not None:
-        xp = foreign_namespace(probabilities)
+    xp = foreign_namespace(probabilities)
+    if xp is not None:  # one correctly rounded subtraction: exact on any IEEE device
         if labels is None:
-            return 1.0 - xp.astype(probabilities, xp.float64)  # exact on any IEEE device
-        return on_host(lac_scores, probabilities, labels)
+            return 1.0 - xp.astype(probabilities, xp.float64)
+        if foreign_namespace(labels) is None:
+            return on_host(lac_scores, probabilities, labels)
+        return 1.0 - xp.astype(take_labels(probabilities, labels, xp), xp.float64)
     if labels is None:
         return 1.0 - _as_float64(probabilities)
     probabilities = np.asarray(probabilities)
@@ -147,16 +151,10 @@ def _mix(z: np.ndarray) -> np.ndarray:
 
 
 def _score_key(random_state: Any) -> np.uint64:
-    if random_state is None:
+    key = check_random_state(random_state)
+    if key is None:
         return np.uint64(0)
-    if isinstance(random_state, bool) or not isinstance(random_state, numbers.Integral):
-        raise TypeError(
-            "random_state: expected None or a non-negative integer (the uniforms are a function "
-            f"of the row and this key, so a Generator cannot be used), got {random_state!r}"
-        )
-    if random_state < 0:
-        raise ValueError(f"random_state: must be >= 0, got {random_state}")
-    return np.random.SeedSequence(int(random_state)).generate_state(1, np.uint64)[0]
+    return np.random.SeedSequence(key).generate_state(1, np.uint64)[0]
 
 
 def score_uniforms(probabilities: Any, random_state: int | None = None) -> np.ndarray:
@@ -340,12 +338,12 @@ def _kl_scores(p: np.ndarray, background: np.ndarray,
     out = np.empty(p.shape[0], dtype=np.float64)
     # Row blocks keep the float64 copy and the logs in cache (2-3x faster than whole-array
     # passes); every row's arithmetic is the same whatever the block size or layout.
-    for start in range(0, p.shape[0], _BLOCK_ROWS):
-        block = p[start : start + _BLOCK_ROWS].astype(np.float64)
+    for start in range(0, p.shape[0], BLOCK_ROWS):
+        block = p[start : start + BLOCK_ROWS].astype(np.float64)
         plogp = np.zeros_like(block)
         np.log(block, out=plogp, where=block > 0)
         plogp *= block
-        out[start : start + _BLOCK_ROWS] = row_sum(plogp) + log_inverse_epsilon * row_sum(
+        out[start : start + BLOCK_ROWS] = row_sum(plogp) + log_inverse_epsilon * row_sum(
             block, background
         )
     return out

@@ -17,12 +17,11 @@ RARE = [4, 5]
 
 
 @pytest.fixture(autouse=True)
-def device_code_on_cpu_tensors(monkeypatch):
+def device_code_on_cpu_tensors():
     """These tests run the device code on CPU tensors (by default those take the numpy path,
-    see hcp._array_api.CPU_TENSORS_ON_HOST; the tests of that route say so)."""
-    from hcp import _array_api
-
-    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", False)
+    see hcp.config; the tests of that route say so)."""
+    with hcp.config_context(cpu_tensors="torch"):
+        yield
 
 
 def _data(n: int, seed: int, dtype=np.float32):
@@ -262,9 +261,56 @@ def test_grid_adapters_on_device_match_numpy(namespace):
     bad[1, 2, 0] = 7
     with pytest.raises(ValueError, match=r"value 7 at position \(1, 2, 0\) is outside 0..5"):
         grid_to_rows(convert(volume), convert(bad))
-    with pytest.raises(ValueError, match="index: expected increasing voxel indices"):
+    with pytest.raises(ValueError, match="index: contains duplicate voxel indices"):
         rows_to_grid(got.labels, convert(np.zeros(got.labels.shape[0], dtype=np.int64)),
                      (5, 4, 3), fill=255)
+
+
+@pytest.mark.parametrize("namespace", sorted(NAMESPACES))
+def test_the_grid_contract_is_the_same_for_numpy_and_device_arrays(namespace):
+    """One contract (hcp/occ/grid.py): indices unique in any order, float16/32/64 volumes,
+    representable fills — the same answers and the same errors for every namespace."""
+    from hcp.occ import grid_to_rows, rows_to_grid, softmax
+
+    convert = NAMESPACES[namespace]
+    rng = np.random.default_rng(13)
+    values = rng.integers(0, 9, size=7).astype(np.uint8)
+    index = rng.permutation(24)[:7].astype(np.int64)  # unique, not increasing
+    expected = rows_to_grid(values, index, (2, 3, 4), fill=255)
+    got = rows_to_grid(convert(values), convert(index), (2, 3, 4), fill=255)
+    np.testing.assert_array_equal(_host(got), expected)
+    assert expected[np.unravel_index(index, (2, 3, 4))].tolist() == values.tolist()
+    wide = rng.random((7, 3)).astype(np.float32)
+    np.testing.assert_array_equal(_host(rows_to_grid(convert(wide), convert(index), (2, 3, 4))),
+                                  rows_to_grid(wide, index, (2, 3, 4)))
+    twice = index.copy()
+    twice[3] = twice[5]
+    for source in (np, convert):
+        array = (lambda a: a) if source is np else convert
+        with pytest.raises(ValueError, match="index: contains duplicate voxel indices"):
+            rows_to_grid(array(values), array(twice), (2, 3, 4), fill=255)
+        with pytest.raises(ValueError, match="index: value 30 at position 1 is outside 0..23"):
+            rows_to_grid(array(values[:2]), array(np.array([0, 30])), (2, 3, 4))
+        with pytest.raises(ValueError, match="fill: 300"):
+            rows_to_grid(array(values), array(index), (2, 3, 4), fill=300)
+        with pytest.raises(TypeError, match="probs: dtype .*int64 is not float16, float32"):
+            grid_to_rows(array(np.zeros((2, 1, 1, 1), dtype=np.int64)))
+        with pytest.raises(TypeError, match="logits: dtype .*int32 is not float16, float32"):
+            softmax(array(np.zeros((2, 3), dtype=np.int32)))
+    logits = (rng.normal(size=(4, 6)) * 20).astype(np.float32)
+    np.testing.assert_allclose(_host(softmax(convert(logits), axis=1)), softmax(logits, axis=1),
+                               rtol=1e-6)
+
+
+def test_bfloat16_volumes_are_tensors_only_and_exact():
+    from hcp.occ import grid_to_rows
+
+    volume = torch.rand(3, 2, 2, 2).to(torch.bfloat16)
+    rows = grid_to_rows(volume)
+    assert rows.rows.dtype == torch.bfloat16
+    np.testing.assert_array_equal(
+        rows.rows.float().numpy(),
+        grid_to_rows(volume.float().numpy()).rows)
 
 
 def test_predict_scan_on_device_beyond_32_classes():
@@ -314,16 +360,15 @@ def test_score_functions_follow_the_input_namespace(namespace):
 @pytest.mark.parametrize("name", sorted(ESTIMATORS))
 @pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
 def test_cpu_tensors_take_the_numpy_path_and_give_tensors(name, dtype, monkeypatch):
-    from hcp import _array_api
-    from hcp._base import ConformalClassifierMixin
+    from hcp import _base
 
-    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", True)
+    hcp.set_config(cpu_tensors="numpy")  # inside the fixture's context, which restores it
 
     def refuse(*args, **kwargs):
         raise AssertionError("a CPU tensor went through the device code")
 
-    monkeypatch.setattr(ConformalClassifierMixin, "_map_on_device", refuse)
-    monkeypatch.setattr(ConformalClassifierMixin, "_fit_on_device", refuse)
+    # the device code's entry point, in fit and in every prediction
+    monkeypatch.setattr(_base, "device_probabilities", refuse)
     p, y = _data(3000, seed=21, dtype=dtype)
     reference = ESTIMATORS[name]().fit(p[:2000], y[:2000])
     model = ESTIMATORS[name]().fit(_torch(p[:2000]), torch.from_numpy(y[:2000]))
@@ -347,10 +392,8 @@ def test_cpu_tensors_take_the_numpy_path_and_give_tensors(name, dtype, monkeypat
     np.testing.assert_array_equal(model.predict_set(wide).numpy(), sets.numpy())
 
 
-def test_cpu_tensors_on_the_numpy_path_are_refused_like_numpy(monkeypatch):
-    from hcp import _array_api
-
-    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", True)
+def test_cpu_tensors_on_the_numpy_path_are_refused_like_numpy():
+    hcp.set_config(cpu_tensors="numpy")  # inside the fixture's context, which restores it
     p, y = _data(500, seed=22)
     model = hcp.ClassConditionalConformalClassifier(alpha=0.1).fit(p, y)
     bad = p.copy()
@@ -398,10 +441,8 @@ class _TensorEstimator:
 
 
 @pytest.mark.parametrize("on_host", [True, False])
-def test_an_estimator_returning_cpu_tensors_with_string_classes_predicts(on_host, monkeypatch):
-    from hcp import _array_api
-
-    monkeypatch.setattr(_array_api, "CPU_TENSORS_ON_HOST", on_host)
+def test_an_estimator_returning_cpu_tensors_with_string_classes_predicts(on_host):
+    hcp.set_config(cpu_tensors="numpy" if on_host else "torch")  # the fixture restores it
     P, y = _data(120, 3)
     estimator = _TensorEstimator(P)
     index = np.arange(120)[:, None]
