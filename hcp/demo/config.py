@@ -355,7 +355,7 @@ def default_config() -> DemoConfig:
 
 
 def quick_config() -> DemoConfig:
-    """The ``--quick`` demo: 32 validation scenes (Table 1 on the first 8), two split seeds,
+    """The ``--quick`` demo: 30 validation scenes (Table 1 on the first 8), two split seeds,
     the first training seed only, short sweeps."""
-    return DemoConfig(n_val=32, n_table1=8, split_seeds=(0, 1), scales=(0.86, 0.98),
+    return DemoConfig(n_val=30, n_table1=8, split_seeds=(0, 1), scales=(0.86, 0.98),
                       recall_targets=(0.5, 0.9), floor_draws=2000, all_seeds=False, quick=True)

@@ -87,11 +87,28 @@ def run_demo(out_dir, *, config: DemoConfig | None = None, weights=None, quick: 
     deterministic = torch.are_deterministic_algorithms_enabled()
     try:
         torch.set_num_threads(config.threads)
-        torch.use_deterministic_algorithms(True)
+        _deterministic_algorithms(True)
         return _run(config, weights, out, progress)
     finally:
         torch.set_num_threads(threads)
-        torch.use_deterministic_algorithms(deterministic)
+        _deterministic_algorithms(deterministic)
+
+
+def _deterministic_algorithms(mode: bool) -> None:
+    """``torch.use_deterministic_algorithms(mode)`` without its import of ``torch._inductor``
+    (2.4 s on this CPU, a third of ``--quick``'s budget, only to set a flag of the compiler
+    that the demo never runs): torch's own switch, and the compiler's flag too if the compiler
+    is loaded. Falls back to the public function where torch lacks the switch."""
+    import sys
+
+    switch = getattr(torch._C, "_set_deterministic_algorithms", None)
+    if switch is None:
+        torch.use_deterministic_algorithms(mode)
+        return
+    switch(mode, warn_only=False)
+    compiler = sys.modules.get("torch._inductor.config")
+    if compiler is not None:
+        compiler.deterministic = mode
 
 
 class _Stages:

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hcp.demo._render import render_scene as _render
 from hcp.demo.data import FrameSet, depth_error_model, progress_bar
 
 __all__ = ["SceneSet", "default_cache_dir", "cache_key", "load_scenes", "family_frames",
@@ -92,21 +93,6 @@ def cache_key(voxel_size: float, downscale: float, world: str | None = None) -> 
                        "voxel_size": float(voxel_size), "downscale": float(downscale)},
                       sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:24]
-
-
-def _render(task: tuple[int, float, float]) -> dict:
-    from hcp.occ.synthetic import make_frame
-
-    seed, voxel_size, downscale = task
-    # error_model only decides d̂, which family_frames redraws per family
-    frame = make_frame(int(seed), voxel_size=voxel_size, downscale=downscale)
-    # C order: the renderer's image is a transposed view, and torch's convolutions may pick
-    # another kernel (other rounding) for another memory layout than the cached copy's
-    return {"image": np.ascontiguousarray(frame.image, dtype=np.float32),
-            "depth": np.asarray(frame.depth, dtype=np.float64),
-            "semantic": np.asarray(frame.semantic, dtype=np.uint8),
-            "labels": np.asarray(frame.labels_eval, dtype=np.uint8),
-            "visible": np.asarray(frame.camera_seen, dtype=bool)}
 
 
 def _read(path: Path, key: str, seed: int, shapes: dict | None) -> dict | None:
