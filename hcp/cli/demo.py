@@ -19,7 +19,7 @@ __all__ = ["add_parser", "run", "run_train"]
 EXAMPLES = """\
 examples:
   hcp demo --out demo_out                      # the full demo from the shipped weights
-  hcp demo --out demo_out --quick              # 32 scenes, 2 split seeds, the first seed only
+  hcp demo --out demo_out --quick              # 30 scenes, 2 split seeds, the first seed only
   hcp demo --out demo_out --threads 1          # one torch thread, one scene process
   hcp demo --out demo_out --no-cache           # render every scene again, leave the cache
   hcp demo --out demo_out --families default --n-val 100 --split-seeds 0 1 2

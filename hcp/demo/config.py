@@ -276,7 +276,7 @@ class DemoConfig:
     Examples
     --------
     >>> quick_config().n_val, default_config().n_val
-    (32, 200)
+    (30, 200)
     """
 
     n_val: int = 200
