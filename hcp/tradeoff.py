@@ -30,6 +30,7 @@ from hcp._validation import (
 )
 from hcp.class_conditional import ClassConditionalConformalClassifier
 from hcp.hierarchical import GEOMETRIC_SCORE_NAMES, HierarchicalConformalClassifier
+from hcp.quantile import minimum_calibration_size
 from hcp.score_objects import geometric_score as gate_score
 from hcp.scores import DEFAULT_EPSILON, background_mask
 
@@ -211,7 +212,17 @@ def gate_headroom(
         ``attrs["rare_vs_empty_auc"]`` maps each rare class to the AUC, rows of that class
         against background rows, of the geometric score (low = occupied) and of ``p_y``:
         ``{y: {"geometric": ..., "probability": ...}}``; ``attrs["cccp_average_set_size"]``
-        is CCCP's AvgSize on the rows.
+        is CCCP's AvgSize on the rows. ``attrs["unattainable_classes"]`` maps each
+        non-background class whose target no calibration set of its size can certify (fewer
+        rows than :func:`hcp.quantile.minimum_calibration_size` of its ``α_y``) to ``{"rows":
+        n_y, "rows_needed": ...}``; CCCP's threshold is then +inf and the class sits in every
+        set. ``attrs["cccp_mass_unattainable"]`` is the share of CCCP's non-background set
+        entries that those classes fill. That part of the mass is where HCP's two rules part:
+        the direct rule (``unattainable="cccp"``) keeps the class in every set as CCCP does,
+        the only choice that keeps its guarantee; Algorithm 1 (``rule="paper",
+        unattainable="keep"``) keeps it inside the gate only — smaller sets, with that class's
+        coverage left to the gate and no guarantee. The remedy is a larger ``α_y`` for that
+        class or more calibration rows, not another estimator.
 
     Examples
     --------
@@ -242,7 +253,8 @@ def gate_headroom(
         raise ValueError("occupied_alpha: expected at least one occupied error rate, got none")
     score = gate_score(geometric_score)
     cccp = ClassConditionalConformalClassifier(alpha=alphas).fit(p, y)
-    entries = cccp.predict_set(p)[:, ~background].sum(axis=1)
+    cccp_sets = cccp.predict_set(p)
+    entries = cccp_sets[:, ~background].sum(axis=1)
     total_entries = int(entries.sum())
     truly = ~background[y]
     rows = []
@@ -284,6 +296,15 @@ def gate_headroom(
                                       p[empty_rows, c].astype(np.float64))}
     table.attrs["rare_vs_empty_auc"] = auc
     table.attrs["cccp_average_set_size"] = total_entries / p.shape[0] if p.shape[0] else np.nan
+    counts = np.bincount(y, minlength=k)
+    unattainable = {}
+    for c in np.flatnonzero(~background).tolist():
+        needed = minimum_calibration_size(float(alphas[c]))
+        if counts[c] < needed:
+            unattainable[c] = {"rows": int(counts[c]), "rows_needed": int(needed)}
+    filled = int(cccp_sets[:, list(unattainable)].sum()) if unattainable else 0
+    table.attrs["unattainable_classes"] = unattainable
+    table.attrs["cccp_mass_unattainable"] = filled / total_entries if total_entries else np.nan
     return table
 
 

@@ -657,6 +657,10 @@ def test_evaluate_headroom_prints_gate_headroom_of_all_rows(npy_data, tmp_path, 
     saved = json.loads(out_json.read_text())["summary"]["gate_headroom"]
     np.testing.assert_array_equal(saved["table"]["cccp_mass_outside_gate"],
                                   expected["cccp_mass_outside_gate"])
+    assert saved["unattainable_classes"] == {
+        str(c): v for c, v in expected.attrs["unattainable_classes"].items()}
+    assert saved["cccp_mass_unattainable"] == pytest.approx(
+        expected.attrs["cccp_mass_unattainable"])
     # a CCCP calibration has no gate
     calib_cccp = tmp_path / "cccp.json"
     _run(["calibrate", "--probs", root / "probs", "--labels", root / "labels", "--format", "npy",

@@ -114,6 +114,41 @@ def test_gate_headroom_shrinks_as_the_gate_opens_and_plots():
     assert plot_gate_headroom(table, title="headroom").get_title() == "headroom"
 
 
+def test_gate_headroom_names_the_unattainable_targets_and_their_mass():
+    from hcp.tradeoff import gate_headroom
+
+    p, y = headroom_rows(n=3000)
+    n1 = int((y == 1).sum())  # about 300 rows: a target of 1 - 1e-4 needs 9999
+    alpha = np.array([np.nan, 1e-4, 0.2, 0.1])
+    table = gate_headroom(p, y, rare_classes=[3], alpha=alpha, occupied_alpha=[0.1])
+    assert table.attrs["unattainable_classes"] == {1: {"rows": n1, "rows_needed": 9999}}
+    # CCCP puts class 1 in every set: its entries over all non-background entries
+    from hcp import ClassConditionalConformalClassifier
+
+    sets = ClassConditionalConformalClassifier(alpha=np.where(np.isnan(alpha), 0.5, alpha)
+                                               ).fit(p, y).predict_set(p)
+    assert sets[:, 1].all()
+    expected = sets[:, 1].sum() / sets[:, 1:].sum()
+    assert table.attrs["cccp_mass_unattainable"] == pytest.approx(expected)
+    # and HCP's two rules part exactly there: Algorithm 1 keeps class 1 inside the gate only
+    from hcp import HierarchicalConformalClassifier
+
+    hcp_alpha = np.where(np.isnan(alpha), 0.5, alpha)  # HCP reads the background's entry too
+    with pytest.warns(UserWarning, match=rf"class 1 \({n1} calibration rows, target 0.9999"):
+        direct = HierarchicalConformalClassifier(alpha=hcp_alpha, rare_classes=[3],
+                                                 occupied_alpha=0.1).fit(p, y)
+    with pytest.warns(UserWarning, match="class 1: target coverage 0.9999 is unattainable"):
+        paper = HierarchicalConformalClassifier(alpha=hcp_alpha, rare_classes=[3],
+                                                occupied_alpha=0.1, rule="paper",
+                                                unattainable="keep").fit(p, y)
+    assert 1 in direct.fallback_classes_.tolist()
+    assert direct.predict_set(p)[:, 1].all()
+    assert not paper.predict_set(p)[:, 1].all()
+    reachable = gate_headroom(p, y, rare_classes=[3], alpha=0.1, occupied_alpha=[0.1])
+    assert reachable.attrs["unattainable_classes"] == {}
+    assert reachable.attrs["cccp_mass_unattainable"] == 0.0
+
+
 @pytest.mark.parametrize("kwargs, message", [
     ({"occupied_alpha": []}, "occupied_alpha: expected at least one"),
     ({"occupied_alpha": [0.1, 1.2]}, r"occupied_alpha\[1\]: must lie strictly between"),

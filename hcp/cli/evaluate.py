@@ -146,6 +146,9 @@ def run(args: argparse.Namespace) -> int:
             "rare_vs_empty_auc": {str(c): value for c, value in
                                   headroom.attrs["rare_vs_empty_auc"].items()},
             "cccp_average_set_size": headroom.attrs["cccp_average_set_size"],
+            "unattainable_classes": {str(c): value for c, value in
+                                     headroom.attrs["unattainable_classes"].items()},
+            "cccp_mass_unattainable": headroom.attrs["cccp_mass_unattainable"],
         }
 
     # Report.
@@ -306,6 +309,14 @@ def _print_headroom(table: pd.DataFrame) -> None:
     aucs = ", ".join(f"class {c}: geometric {v['geometric']:.4f}, p_y {v['probability']:.4f}"
                      for c, v in table.attrs["rare_vs_empty_auc"].items())
     print(f"rare-vs-empty AUC: {aucs}")
+    unattainable = table.attrs["unattainable_classes"]
+    if unattainable:
+        names = ", ".join(f"class {c} ({v['rows']} rows, needs {v['rows_needed']})"
+                          for c, v in unattainable.items())
+        print(f"unattainable targets (in every CCCP set): {names}; they fill "
+              f"{table.attrs['cccp_mass_unattainable']:.4f} of CCCP's set mass, which "
+              "rule='paper' with unattainable='keep' would confine to the gate (no guarantee "
+              "for them) and the default direct rule keeps")
 
 
 def _print_evaluation(summary: dict, table: pd.DataFrame) -> None:

@@ -3,8 +3,7 @@
 :class:`ReportWriter` gets one call per stage of the pipeline; each call writes that stage's
 CSV tables and rewrites ``report.md`` with every section finished so far, so an interrupted
 or still running demo leaves a readable report of what it has done. The prose lives in
-``report_templates.md`` (named blocks with ``{field}`` slots); this module only computes the
-fields.
+``report_templates.md`` (named blocks with ``{field}`` slots); this module computes the fields.
 """
 
 from __future__ import annotations
@@ -29,9 +28,11 @@ from hcp.demo.tables import (
     mean_std_table,
     paired_change,
     percent,
+    risk_figure_name,
     risk_spread_frame,
     signed,
     template,
+    unattainable_text,
 )
 from hcp.demo.tables import mean_std_cell as _ms
 from hcp.occ.synthetic import (
@@ -43,11 +44,6 @@ from hcp.occ.synthetic import (
 
 _ANSWERS = {"background_leaf": "empty leaf", "occupied_leaf": "occupied leaf",
             "internal": "coarse node", "root": "root", "empty_set": "empty set"}
-
-
-def risk_figure_name(family: str, first: str) -> str:
-    """The per-scan figure of ``family`` (the first family's has the plain name)."""
-    return "fig_risk_per_scan.png" if family == first else f"fig_risk_per_scan_{family}.png"
 
 
 __all__ = ["concat", "markdown_table", "mean_std_table", "ReportWriter", "summary_text",
@@ -302,6 +298,7 @@ class ReportWriter:
             headroom=head["cccp_mass_outside_gate"], auc=auc,
             prediction=template("headroom_small" if head["cccp_mass_outside_gate"]
                                 < SMALL_HEADROOM else "headroom_large"),
+            unattainable=unattainable_text(head),
             n_splits=len(result["per_seed"]),
             floor_scene=_ms(result["table2_floor"]["scene"], "CovGap"),
             floor_voxel=_ms(result["table2_floor"]["voxel"], "CovGap"),

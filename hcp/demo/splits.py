@@ -99,7 +99,10 @@ def split_record(scene_rows: dict, calibration: np.ndarray, test: np.ndarray, se
         "occupied_share": float(table["occupied_share"].iloc[0]),
         "cccp_average_set_size": float(table.attrs["cccp_average_set_size"]),
         "rare_vs_empty_auc": {CLASS_NAMES[c]: v
-                              for c, v in table.attrs["rare_vs_empty_auc"].items()}}
+                              for c, v in table.attrs["rare_vs_empty_auc"].items()},
+        "unattainable_classes": {CLASS_NAMES[c]: v
+                                 for c, v in table.attrs["unattainable_classes"].items()},
+        "cccp_mass_unattainable": float(table.attrs["cccp_mass_unattainable"])}
     first = {"rows": split, "alpha": alpha, "non_vacuous": non_vacuous, "results": results,
              "notes": notes, "voxel_hcp": voxel_results[2], "calibration_scenes": calibration,
              "test_scenes": test}

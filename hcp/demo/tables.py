@@ -14,7 +14,8 @@ import pandas as pd
 from hcp.demo.per_scan import METHODS
 
 __all__ = ["template", "concat", "markdown_table", "mean_std_table", "mean_std_cell", "percent",
-           "signed", "beyond_noise", "paired_change", "json_ready", "risk_spread_frame"]
+           "signed", "beyond_noise", "paired_change", "json_ready", "risk_spread_frame",
+           "risk_figure_name", "unattainable_text"]
 
 
 @functools.cache
@@ -181,3 +182,19 @@ def risk_spread_frame(risk: dict) -> pd.DataFrame:
                         method["share_above_target_with_class"]),
                     "pooled miss rate": _plus_minus(method["pooled_miss_rate"])})
     return pd.DataFrame(records)
+
+
+def unattainable_text(headroom: dict) -> str:
+    """The headroom paragraph's sentence on the targets no calibration set can certify
+    (``headroom["unattainable_classes"]``, from :func:`hcp.tradeoff.gate_headroom`)."""
+    classes = headroom.get("unattainable_classes") or {}
+    if not classes:
+        return template("headroom_attainable")
+    return template("headroom_unattainable", share=percent(headroom["cccp_mass_unattainable"]),
+                    names=", ".join(f"{name} ({v['rows']} calibration voxels, needs "
+                                    f"{v['rows_needed']})" for name, v in classes.items()))
+
+
+def risk_figure_name(family: str, first: str) -> str:
+    """The per-scan figure of ``family`` (the first family's has the plain name)."""
+    return "fig_risk_per_scan.png" if family == first else f"fig_risk_per_scan_{family}.png"

@@ -204,6 +204,8 @@ def test_summary_schema_has_both_families_with_their_tables(small_summary):
         for split in ("scene", "voxel"):
             assert 0 < record["table2_floor"][split]["CovGap"] < 1
         assert 0 <= record["headroom"]["cccp_mass_outside_gate"] <= 1
+        assert 0 <= record["headroom"]["cccp_mass_unattainable"] <= 1
+        assert isinstance(record["headroom"]["unattainable_classes"], dict)
         claim = summary["figure4"][family]
         assert claim == record["figure4"]
         for field in ("person_recall_gain_pct", "iou_change_pct", "iou_argmax", "iou_gate"):
