@@ -184,8 +184,8 @@ class SplitRunner:
 
     ``rows[family][model]`` are :class:`~hcp.demo.evaluation.SceneRows`; ``splits`` the
     ``(calibration, test)`` scene indices of each seed of ``config.split_seeds``. Entering
-    starts ``config.threads`` workers on the split seeds after the first (none with one
-    thread: then :meth:`collect` computes them itself); :meth:`first_split` computes a
+    starts ``config.threads - 1`` workers (at least one) on the split seeds after the first
+    (none with one thread: then :meth:`collect` computes them itself); :meth:`first_split` computes a
     family's first split in full meanwhile, and :meth:`collect` waits for the workers and
     returns per family: ``per_seed`` records, ``first`` (the first split's full results),
     ``table2``, ``voxel_split``, ``table2_floor`` and ``figure4`` (mean and std over split
@@ -213,8 +213,10 @@ class SplitRunner:
                                                      scene_rows.visible, scene_rows.offsets),
                                            strict=True):
                         np.save(Path(self.folder.name) / f"{family}-{model}-{part}.npy", array)
+            # one worker fewer than the threads: the main process computes the first split
+            # and the report's stages meanwhile, so a worker per thread oversubscribes
             self.pool = multiprocessing.get_context("spawn").Pool(
-                min(self.config.threads, len(self.tasks)))
+                max(1, min(self.config.threads - 1, len(self.tasks))))
             self.pending = self.pool.imap_unordered(
                 _worker, [(self.folder.name, f, s, c, t, self.config)
                           for f, s, c, t in self.tasks])
