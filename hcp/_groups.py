@@ -25,7 +25,8 @@ import numpy as np
 
 from hcp.calibration import CalibrationStage
 
-__all__ = ["GroupedStage", "check_groups", "group_positions", "GROUP_ATTRIBUTES"]
+__all__ = ["GroupedStage", "check_groups", "group_positions", "GROUP_ATTRIBUTES",
+           "saved_with_groups", "saved_group_values"]
 
 #: Fitted attributes of an estimator calibrated with groups (``None`` when fitted without).
 GROUP_ATTRIBUTES = ("group_values_", "group_thresholds_", "group_counts_", "group_fallback_")
@@ -165,6 +166,32 @@ def warn_fallback(estimator: str, fallback: np.ndarray, counts: np.ndarray,
     )
 
 
+def saved_with_groups(fitted: dict, names: tuple[str, ...]) -> bool:
+    """Loading: whether a file's group attributes ``names`` are all set (fitted with groups);
+    all null fills them with ``None`` and gives ``False``; a mix is a ``ValueError``."""
+    present = [name for name in names if fitted.get(name) is not None]
+    if not present:
+        fitted.update(dict.fromkeys(names))
+        return False
+    if len(present) != len(names):
+        missing = next(name for name in names if fitted.get(name) is None)
+        raise ValueError(f"fitted.{missing}: null, but fitted.{present[0]} is set")
+    return True
+
+
+def saved_group_values(fitted: dict) -> np.ndarray:
+    """Loading: a file's ``group_values_``, a non-empty strictly increasing integer array."""
+    from hcp.persistence import saved_array
+
+    raw_values = fitted["group_values_"]
+    if not isinstance(raw_values, np.ndarray) or raw_values.ndim != 1 or not raw_values.size:
+        raise ValueError("fitted.group_values_: expected a non-empty 1-D array")
+    values = saved_array(raw_values, "group_values_", "iu", raw_values.shape)
+    if (np.diff(values) <= 0).any():
+        raise ValueError("fitted.group_values_: expected strictly increasing group values")
+    return values
+
+
 def check_group_state(fitted: dict, pooled_thresholds: np.ndarray, pooled_counts: np.ndarray,
                       ranks_of: Any) -> None:
     """Loading: the group attributes are all null (fitted without groups) or consistent —
@@ -175,19 +202,9 @@ def check_group_state(fitted: dict, pooled_thresholds: np.ndarray, pooled_counts
     """
     from hcp.persistence import check_infinite_where, check_same, saved_array
 
-    present = [name for name in GROUP_ATTRIBUTES if fitted.get(name) is not None]
-    if not present:
-        fitted.update(dict.fromkeys(GROUP_ATTRIBUTES))
+    if not saved_with_groups(fitted, GROUP_ATTRIBUTES):
         return
-    if len(present) != len(GROUP_ATTRIBUTES):
-        missing = next(name for name in GROUP_ATTRIBUTES if fitted.get(name) is None)
-        raise ValueError(f"fitted.{missing}: null, but fitted.{present[0]} is set")
-    raw_values = fitted["group_values_"]
-    if not isinstance(raw_values, np.ndarray) or raw_values.ndim != 1 or not raw_values.size:
-        raise ValueError("fitted.group_values_: expected a non-empty 1-D array")
-    values = saved_array(raw_values, "group_values_", "iu", raw_values.shape)
-    if (np.diff(values) <= 0).any():
-        raise ValueError("fitted.group_values_: expected strictly increasing group values")
+    values = saved_group_values(fitted)
     n_base = pooled_counts.shape[0]
     shape = (n_base, values.shape[0]) if fitted["group_thresholds_"].ndim == 2 else (
         values.shape[0],)

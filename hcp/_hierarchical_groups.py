@@ -377,25 +377,14 @@ def group_occupied_builder(model: Any, dtype: np.dtype, position: int):
 def check_hcp_group_state(model: Any, fitted: dict, derived: dict) -> None:
     """Loading: the group attributes are all null, or consistent with each other, with the
     pooled state and, per group, with the checks of a fit without groups."""
-    from hcp._groups import GROUP_ATTRIBUTES
+    from hcp._groups import GROUP_ATTRIBUTES, saved_group_values, saved_with_groups
     from hcp.persistence import check_same, saved_array
 
-    names = (*GROUP_ATTRIBUTES, *GROUP_EXTRA_ATTRIBUTES)
-    present = [name for name in names if fitted.get(name) is not None]
-    if not present:
-        fitted.update(dict.fromkeys(names))
+    if not saved_with_groups(fitted, (*GROUP_ATTRIBUTES, *GROUP_EXTRA_ATTRIBUTES)):
         return
-    if len(present) != len(names):
-        missing = next(name for name in names if fitted.get(name) is None)
-        raise ValueError(f"fitted.{missing}: null, but fitted.{present[0]} is set")
     _check_grouped_params(model)
     k = fitted["n_classes_"]
-    raw_values = fitted["group_values_"]
-    if not isinstance(raw_values, np.ndarray) or raw_values.ndim != 1 or not raw_values.size:
-        raise ValueError("fitted.group_values_: expected a non-empty 1-D array")
-    values = saved_array(raw_values, "group_values_", "iu", raw_values.shape)
-    if (np.diff(values) <= 0).any():
-        raise ValueError("fitted.group_values_: expected strictly increasing group values")
+    values = saved_group_values(fitted)
     n_groups = values.shape[0]
     shape = (k, n_groups)
     cells = saved_array(fitted["group_counts_"], "group_counts_", "iu", shape)

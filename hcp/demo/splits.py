@@ -185,11 +185,11 @@ class SplitRunner:
     ``rows[family][model]`` are :class:`~hcp.demo.evaluation.SceneRows`; ``splits`` the
     ``(calibration, test)`` scene indices of each seed of ``config.split_seeds``. Entering
     starts ``config.threads - 1`` workers (at least one) on the split seeds after the first
-    (none with one thread: then :meth:`collect` computes them itself); :meth:`first_split` computes a
-    family's first split in full meanwhile, and :meth:`collect` waits for the workers and
-    returns per family: ``per_seed`` records, ``first`` (the first split's full results),
-    ``table2``, ``voxel_split``, ``table2_floor`` and ``figure4`` (mean and std over split
-    seeds) and ``headroom`` (first split).
+    (none with one thread: then :meth:`collect` computes them itself); :meth:`first_split`
+    computes a family's first split in full meanwhile, and :meth:`collect` waits for the
+    workers and returns per family: ``per_seed`` records, ``first`` (the first split's full
+    results), ``table2``, ``voxel_split``, ``table2_floor`` and ``figure4`` (mean and std over
+    split seeds) and ``headroom`` (first split).
     """
 
     def __init__(self, rows: dict, splits: list, config: DemoConfig) -> None:
