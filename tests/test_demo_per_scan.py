@@ -13,6 +13,7 @@ import pytest
 from hcp import ConformalRiskControl, HierarchicalConformalClassifier
 from hcp.alpha import scaled_error_alpha
 from hcp.demo.evaluation import VoxelRows
+from hcp.demo.label_tree import tree_section
 from hcp.demo.per_scan import (
     METHODS,
     aggregate_risk,
@@ -20,7 +21,6 @@ from hcp.demo.per_scan import (
     plot_risk_per_scan,
     risk_section,
     scan_index,
-    tree_section,
 )
 from hcp.occ.datasets import semantickitti
 from hcp.occ.synthetic import CLASS_NAMES

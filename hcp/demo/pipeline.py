@@ -31,11 +31,11 @@ from hcp.demo.evaluation import (
     ssc_row,
     tradeoff_table,
 )
+from hcp.demo.label_tree import tree_section
 from hcp.demo.per_scan import (
     aggregate_risk,
     plot_risk_per_scan,
     risk_section,
-    tree_section,
 )
 from hcp.demo.scenes import family_frames, load_scenes
 from hcp.demo.splits import CALIBRATED, SplitRunner
