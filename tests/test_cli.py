@@ -300,6 +300,9 @@ def test_demo_is_wired_to_run_demo(monkeypatch, tmp_path, capsys):
     fake.run_demo = lambda out_dir, **kwargs: calls.append(
         (out_dir, kwargs["config"].settings, kwargs["weights"], kwargs["progress"]))
     monkeypatch.setitem(sys.modules, "hcp.demo", fake)
+    # the command checks that the pipeline imports; without this the test would depend on an
+    # earlier test having imported the real one
+    monkeypatch.setitem(sys.modules, "hcp.demo.pipeline", types.ModuleType("hcp.demo.pipeline"))
     status, _, _ = _run(["demo", "--out", tmp_path, "--quick", "--threads", "3", "--weights",
                          "w", "--occupied-alpha", "even", "--quiet"], capsys)
     assert status == 0
@@ -313,6 +316,9 @@ def test_demo_train_is_wired_to_train_families(monkeypatch, tmp_path, capsys):
     fake.train_families = lambda out_dir, families, **kwargs: calls.append(
         (out_dir, families, kwargs))
     monkeypatch.setitem(sys.modules, "hcp.demo", fake)
+    # the command checks that the pipeline imports; without this the test would depend on an
+    # earlier test having imported the real one
+    monkeypatch.setitem(sys.modules, "hcp.demo.pipeline", types.ModuleType("hcp.demo.pipeline"))
     status, _, _ = _run(["demo", "train", "--out", tmp_path, "--seeds", "4", "5", "--jobs", "1",
                          "--steps", "7", "--quiet"], capsys)
     assert status == 0
