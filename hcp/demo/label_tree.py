@@ -1,9 +1,10 @@
 """The demo's label-tree section: HCP with SemanticKITTI's taxonomy beside two-level HCP.
 
 :func:`tree_section` fits both on a :class:`~hcp.demo.evaluation.VoxelRows`, and reports node
-coverage, leaf coverage against the targets, and where :meth:`predict_node` answers (a leaf,
-a coarse internal node, the root, or an empty set). Split from :mod:`hcp.demo.per_scan`,
-whose input checks it shares.
+coverage, leaf coverage against the targets, and where
+:meth:`~hcp.HierarchicalConformalClassifier.predict_node` answers (a leaf, a coarse internal
+node, the root, or an empty set). Split from :mod:`hcp.demo.per_scan`, whose input checks it
+shares.
 """
 
 from __future__ import annotations
@@ -116,7 +117,7 @@ def tree_section(rows: Any, alpha: Any, rare_classes: Sequence[int], *,
     occupied_alpha, epsilon, geometric_score
         HCP's gate, as in Table 2.
     class_names, model
-        As for :func:`risk_section`.
+        As for :func:`hcp.demo.per_scan.risk_section`.
 
     Returns
     -------

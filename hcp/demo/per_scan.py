@@ -9,10 +9,11 @@ Two sections, each a function of one model's :class:`hcp.demo.evaluation.VoxelRo
   (``occupied_risk``: the expected share of a scan's class voxels the gate misses is at most
   ``α_o``, over exchangeable scans). :func:`aggregate_risk` pools it over split seeds and
   :func:`plot_risk_per_scan` draws it.
-* :func:`tree_section` — HCP with SemanticKITTI's label tree (a gate at every node with a rare
-  class under it), node-level coverage (:func:`hcp.metrics.node_coverage`), leaf coverage
-  against the targets, and how often the deepest sure node (``predict_node``) is a leaf, a
-  coarse node or the root, beside the two-level HCP's sets.
+* :func:`hcp.demo.label_tree.tree_section` — HCP with SemanticKITTI's label tree (a gate at
+  every node with a rare class under it), node-level coverage
+  (:func:`hcp.metrics.node_coverage`), leaf coverage against the targets, and how often the
+  deepest sure node (``predict_node``) is a leaf, a coarse node or the root, beside the
+  two-level HCP's sets.
 
 Both return a :class:`Section`: a JSON-ready ``summary`` dict (no NaN: undefined numbers are
 ``None``) and a tidy ``table``.
