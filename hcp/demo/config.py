@@ -39,20 +39,22 @@ VARIANT_NAMES: tuple[str, ...] = tuple(name for name, _, _ in VARIANTS)
 #: Network families trained by ``hcp demo train``: family name -> TrainConfig overrides.
 #: "default" is the demo's own family (all four variants). "voxformer-like" aims at VoxFormer's
 #: error profile on SemanticKITTI (base IoU 44, mIoU 13, precision 62, recall 60) by honest
-#: means only (docs/demo.md, "Network families"): half-width image encoder and 3D head, 1000
-#: steps (0.4 of the default budget), inverse-frequency class weights with the empty class
-#: weighted 8 times (the two together trade the argmax's geometry against its rare classes),
-#: and a frozen depth model with 12 times the world's stereo disparity noise and bias (a
-#: monocular-like depth network); only base and Depth-UP.
+#: means only (docs/demo.md, "Network families"), all on the network and its depth input: the
+#: image reaches only the voxels the depth puts points in (VoxFormer's depth-based query
+#: proposals, radius 0; the others get a learned mask token), no position channels, a 3D head
+#: of one full-resolution 3 x 3 x 3 convolution (no scene completion beyond its neighbours),
+#: 1000 steps (0.4 of the default budget), and a frozen depth model with 12 times the world's
+#: stereo disparity noise and bias (a monocular-like depth network, abs-rel error 0.16 against
+#: 0.045); only base and Depth-UP. Its geometry is then the depth's, as VoxFormer's is.
 FAMILIES: dict[str, dict] = {
     "default": {},
     "voxformer-like": {
         "variants": ("base", "depth-up"),
-        "image_channels": 6,
-        "hidden_channels": 8,
         "steps": 1000,
-        "class_weighting": "inverse-frequency",
-        "empty_weight": 8.0,
+        "queries": "depth",
+        "proposal_radius": 0,
+        "position_channels": False,
+        "head_levels": 0,
         "depth_error_scale": 12.0,
     },
 }
@@ -60,6 +62,12 @@ FAMILIES: dict[str, dict] = {
 # Class-weighting rules of the occupancy networks' cross-entropy (TrainConfig.class_weighting;
 # hcp.demo.network.class_weights implements them).
 CLASS_WEIGHTINGS: tuple[str, ...] = ("inverse-sqrt", "inverse-frequency", "inverse-log")
+
+#: How voxels query the image features (``queries`` of the occupancy network):
+#: ``"dense"``, every voxel in view samples them; ``"depth"``, only voxels within one voxel
+#: of the voxelized depth do (VoxFormer's depth-based query proposals), the others get a
+#: learned mask token.
+QUERY_MODES: tuple[str, ...] = ("dense", "depth")
 
 # Person and bicyclist, the paper's safety-critical rare classes (SemanticKITTI learning map).
 RARE_CLASSES: tuple[int, ...] = (6, 7)
@@ -118,6 +126,17 @@ class TrainConfig:
         Widths of the 2D image encoder (F_I), the PSS depth encoder (F_D) and the 3D head.
     depth_base_channels : int
         Width of the PSS depth encoder's first stage (ResNet-18's is 64).
+    queries : str
+        How voxels query the image features (:data:`QUERY_MODES`): ``"dense"`` (every voxel
+        in view) or ``"depth"`` (only voxels within ``proposal_radius`` of the voxelized
+        depth, VoxFormer's query proposals; the others get a learned mask token).
+    proposal_radius : int
+        With ``queries="depth"``: how far (in voxels, a cube) a depth proposal reaches.
+    position_channels : bool
+        Feed the 3D head the two position channels (forward distance and height).
+    head_levels : int
+        Stride-2 levels of the 3D head (2, 1 or 0): the smaller, the less of the scene the
+        head can complete beyond what the depth and the image show around each voxel.
     depth_error_scale : float
         Scales the frozen depth model's disparity noise and bias (1: the world's stereo-like
         model; the voxformer-like family's larger value stands for a monocular depth network,
@@ -153,6 +172,10 @@ class TrainConfig:
     hidden_channels: int = 16
     depth_base_channels: int = 4
     depth_error_scale: float = 1.0
+    queries: str = "dense"
+    proposal_radius: int = 1
+    position_channels: bool = True
+    head_levels: int = 2
     variants: tuple[str, ...] = VARIANT_NAMES
     family: str = "default"
 
@@ -173,6 +196,18 @@ class TrainConfig:
         if self.class_weighting not in CLASS_WEIGHTINGS:
             raise ValueError(f"class_weighting: expected one of {list(CLASS_WEIGHTINGS)}, got "
                              f"{self.class_weighting!r}")
+        if self.queries not in QUERY_MODES:
+            raise ValueError(f"queries: expected one of {list(QUERY_MODES)}, got "
+                             f"{self.queries!r}")
+        if isinstance(self.proposal_radius, bool) or not isinstance(self.proposal_radius, int) \
+                or self.proposal_radius < 0:
+            raise ValueError(f"proposal_radius: expected an int >= 0, got "
+                             f"{self.proposal_radius!r}")
+        if isinstance(self.head_levels, bool) or self.head_levels not in (0, 1, 2):
+            raise ValueError(f"head_levels: expected 0, 1 or 2, got {self.head_levels!r}")
+        if not isinstance(self.position_channels, bool):
+            raise ValueError(f"position_channels: expected True or False, got "
+                             f"{self.position_channels!r}")
         if not self.variants or len(set(self.variants)) != len(self.variants):
             raise ValueError(f"variants: expected distinct variant names, got {self.variants!r}")
         for position, name in enumerate(self.variants):
@@ -214,8 +249,8 @@ def family_config(family: str, **changes) -> TrainConfig:
     Examples
     --------
     >>> config = family_config("voxformer-like")
-    >>> config.variants, config.family, config.hidden_channels
-    (('base', 'depth-up'), 'voxformer-like', 8)
+    >>> config.variants, config.family, config.queries, config.head_levels
+    (('base', 'depth-up'), 'voxformer-like', 'depth', 0)
     >>> family_config("default", steps=10).steps
     10
     """

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional
 
-from hcp.demo.config import CLASS_WEIGHTINGS
+from hcp.demo.config import CLASS_WEIGHTINGS, QUERY_MODES
 from hcp.demo.data import DEPTH_SCALE, FrameSet, VoxelProjection
 from hcp.depth_up import DepthFeatureEncoder, fuse_depth_features
 
@@ -43,29 +43,39 @@ class _ImageEncoder(nn.Module):
 
 
 class _Head3D(nn.Module):
-    """Two stride-2 levels down and back up, a full-resolution skip, a 1 x 1 x 1 classifier MLP.
+    """Stride-2 levels down and back up, a full-resolution skip, a 1 x 1 x 1 classifier MLP.
 
-    The heavy 3 x 3 x 3 convolutions run at 1/2 and 1/4 resolution so that a 128 x 128 x 16
-    grid trains in a fraction of a second per frame on two CPU cores. Batch normalization
-    after every convolution keeps the few hundred training steps well conditioned.
+    With ``levels=2`` (the default) the heavy 3 x 3 x 3 convolutions run at 1/2 and 1/4
+    resolution so that a 128 x 128 x 16 grid trains in a fraction of a second per frame on two
+    CPU cores; ``levels=1`` stops at 1/2 and ``levels=0`` runs one 3 x 3 x 3 convolution at
+    full resolution, each a smaller receptive field (about 23, 9 and 3 voxels across): the less
+    the head sees around a voxel, the less of the scene it can complete beyond what the depth
+    and the image show it there. Batch normalization after every convolution keeps the few
+    hundred training steps well conditioned.
     """
 
-    def __init__(self, in_channels: int, hidden: int, n_classes: int) -> None:
+    def __init__(self, in_channels: int, hidden: int, n_classes: int, levels: int = 2) -> None:
         super().__init__()
         wide = 2 * hidden
+        self.levels = levels
 
         def unit(conv: nn.Module, channels: int) -> nn.Sequential:
             return nn.Sequential(conv, nn.BatchNorm3d(channels), nn.ReLU(inplace=True))
 
         self.inputs = nn.BatchNorm3d(in_channels)
-        self.down1 = unit(nn.Conv3d(in_channels, hidden, 2, stride=2), hidden)
-        self.block1 = unit(nn.Conv3d(hidden, hidden, 3, padding=1), hidden)
-        self.down2 = unit(nn.Conv3d(hidden, wide, 2, stride=2), wide)
-        self.block2 = nn.Sequential(unit(nn.Conv3d(wide, wide, 3, padding=1), wide),
-                                    unit(nn.Conv3d(wide, wide, 3, padding=1), wide))
-        self.up2 = unit(nn.ConvTranspose3d(wide, hidden, 2, stride=2), hidden)
-        self.block3 = unit(nn.Conv3d(hidden, hidden, 3, padding=1), hidden)
-        self.up1 = unit(nn.ConvTranspose3d(hidden, hidden, 2, stride=2), hidden)
+        if levels == 0:
+            self.block0 = unit(nn.Conv3d(in_channels, hidden, 3, padding=1), hidden)
+        else:
+            self.down1 = unit(nn.Conv3d(in_channels, hidden, 2, stride=2), hidden)
+            self.block1 = unit(nn.Conv3d(hidden, hidden, 3, padding=1), hidden)
+        if levels == 2:
+            self.down2 = unit(nn.Conv3d(hidden, wide, 2, stride=2), wide)
+            self.block2 = nn.Sequential(unit(nn.Conv3d(wide, wide, 3, padding=1), wide),
+                                        unit(nn.Conv3d(wide, wide, 3, padding=1), wide))
+            self.up2 = unit(nn.ConvTranspose3d(wide, hidden, 2, stride=2), hidden)
+        if levels >= 1:
+            self.block3 = unit(nn.Conv3d(hidden, hidden, 3, padding=1), hidden)
+            self.up1 = unit(nn.ConvTranspose3d(hidden, hidden, 2, stride=2), hidden)
         # A nonlinear per-voxel layer at full resolution: "occupied here" AND "looks like
         # class c at this pixel" is not linear in the inputs.
         self.classifier = nn.Sequential(
@@ -75,10 +85,13 @@ class _Head3D(nn.Module):
 
     def forward(self, volume: Tensor) -> Tensor:
         volume = self.inputs(volume)
-        half = self.block1(self.down1(volume))
-        quarter = self.block2(self.down2(half))
-        half = self.block3(self.up2(quarter) + half)
-        full = self.up1(half)
+        if self.levels == 0:
+            full = self.block0(volume)
+        else:
+            half = self.block1(self.down1(volume))
+            if self.levels == 2:
+                half = self.up2(self.block2(self.down2(half))) + half
+            full = self.up1(self.block3(half))
         return self.classifier(torch.cat([full, volume], 1))
 
 
@@ -117,10 +130,20 @@ class OccupancyNetwork(nn.Module):
 
     def __init__(self, projection: VoxelProjection, n_classes: int, image_channels: int,
                  depth_channels: int, hidden_channels: int, *, pgc: bool, pss: bool,
-                 depth_base_channels: int = 8) -> None:
+                 depth_base_channels: int = 8, queries: str = "dense",
+                 proposal_radius: int = 1, position_channels: bool = True,
+                 head_levels: int = 2) -> None:
         super().__init__()
+        if queries not in QUERY_MODES:
+            raise ValueError(f"queries: expected one of {list(QUERY_MODES)}, got {queries!r}")
+        if isinstance(proposal_radius, bool) or not isinstance(proposal_radius, int) or (
+                proposal_radius < 0):
+            raise ValueError(f"proposal_radius: expected an int >= 0, got {proposal_radius!r}")
         self.pgc = bool(pgc)
         self.pss = bool(pss)
+        self.queries = queries
+        self.proposal_radius = int(proposal_radius)
+        self.position_channels = bool(position_channels)
         self.grid_shape = projection.grid_shape
         self.register_buffer("sample_grid", projection.sample_grid, persistent=False)
         self.register_buffer("in_view", projection.in_view.to(torch.float32), persistent=False)
@@ -132,8 +155,41 @@ class OccupancyNetwork(nn.Module):
                 in_channels=2, base_channels=depth_base_channels, out_channels=depth_channels,
                 output_stride=4)
             feature_channels += depth_channels
+        if queries == "depth":
+            # The learned feature of a voxel no depth proposal reaches (VoxFormer's mask token).
+            self.mask_token = nn.Parameter(torch.zeros(feature_channels))
         # occupancy grid (1) + sampled features + position (2)
-        self.head = _Head3D(1 + feature_channels + 2, hidden_channels, n_classes)
+        if head_levels not in (0, 1, 2):
+            raise ValueError(f"head_levels: expected 0, 1 or 2, got {head_levels!r}")
+        self.head = _Head3D(1 + feature_channels + 2 * self.position_channels, hidden_channels,
+                            n_classes, levels=head_levels)
+
+    def query_mask(self, grid: Tensor) -> Tensor:
+        """How much each voxel queries the image, ``(B, 1, X, Y, Z)`` from a ``(B, X, Y, Z)`` grid.
+
+        With ``queries="depth"``: the largest grid value within ``proposal_radius`` voxels
+        (a cube, Chebyshev distance), so 1 on and near the voxelized depth of the binary grid,
+        and the probabilistic grid's soft occupancy spread the same way with PGC. With
+        ``"dense"``: 1 everywhere.
+
+        Examples
+        --------
+        >>> from hcp.demo.config import TrainConfig
+        >>> from hcp.demo.data import voxel_projection
+        >>> projection = voxel_projection(TrainConfig(downscale=16))
+        >>> net = OccupancyNetwork(projection, 20, 4, 2, 4, pgc=False, pss=False,
+        ...                        queries="depth", proposal_radius=1)
+        >>> grid = torch.zeros(1, 64, 64, 8)
+        >>> grid[0, 10, 10, 3] = 1.0
+        >>> int(net.query_mask(grid).sum())
+        27
+        """
+        if self.queries == "dense":
+            return torch.ones_like(grid[:, None])
+        radius = self.proposal_radius
+        if radius == 0:
+            return grid[:, None]
+        return functional.max_pool3d(grid[:, None], 2 * radius + 1, stride=1, padding=radius)
 
     def forward(self, image: Tensor, grid: Tensor, depth_hat: Tensor, sigma_hat: Tensor,
                 crop: tuple[int, int, int, int] | None = None) -> Tensor:
@@ -163,8 +219,14 @@ class OccupancyNetwork(nn.Module):
             mode="bilinear", padding_mode="zeros", align_corners=True,
         )[:, :, 0] * in_view.reshape(-1)  # (B, C, V); voxels outside the image get zeros
         sampled = sampled.reshape(batch, -1, *shape)
-        position = position.expand(batch, -1, -1, -1, -1)
-        return self.head(torch.cat([grid[:, None], sampled, position], 1))
+        if self.queries == "depth":
+            proposal = self.query_mask(grid)
+            token = self.mask_token.reshape(1, -1, 1, 1, 1)
+            sampled = proposal * sampled + (1 - proposal) * token
+        parts = [grid[:, None], sampled]
+        if self.position_channels:
+            parts.append(position.expand(batch, -1, -1, -1, -1))
+        return self.head(torch.cat(parts, 1))
 
 
 #: Largest weight of the "inverse-sqrt" rule (classes absent from the labels get it too).

@@ -110,7 +110,10 @@ def build_network(config: TrainConfig, variant: str,
     projection = demo_data.voxel_projection(config) if projection is None else projection
     return OccupancyNetwork(projection, N_CLASSES, config.image_channels, config.depth_channels,
                             config.hidden_channels, pgc=pgc, pss=pss,
-                            depth_base_channels=config.depth_base_channels)
+                            depth_base_channels=config.depth_base_channels,
+                            queries=config.queries, proposal_radius=config.proposal_radius,
+                            position_channels=config.position_channels,
+                            head_levels=config.head_levels)
 
 
 def family_dir(out_dir, family: str) -> Path:
