@@ -5,9 +5,13 @@ per setting, ``--jobs`` settings at a time) on the demo world's 96 training scen
 it on the first ``--scenes`` validation scenes: geometry IoU / precision / recall and mIoU (in
 %), the gate headroom (:func:`hcp.tradeoff.gate_headroom`, CCCP's set mass outside HCP's gate
 at α_o = 0.1 and 0.5) and AvgSize of CCCP, HCP (direct rule) and HCP (Algorithm 1), the
-validation scenes split in halves by scene, targets by the paper's λ = 0.86. One JSON line
-per setting. A setting is ``[name, overrides of the voxformer-like TrainConfig]``; the
-default grid is the one docs/demo.md reports. Usage::
+validation scenes split in halves by scene, targets by the paper's λ = 0.86, and the share
+of the calibration voxels in the largest group of identical probability rows (a network that
+answers every voxel it has no evidence for with one output makes the conformal scores tie,
+and a quantile inside a tie over-covers). One JSON line per setting. A setting is ``[name,
+overrides of the voxformer-like TrainConfig]``; the default grid is the one docs/demo.md
+reports (its first part overrides every architecture setting to the earlier, dense-query
+family). Usage::
 
     python -m benchmarks.family_search --jobs 2
     python -m benchmarks.family_search --grid '[["x", {"steps": 700, "empty_weight": 10}]]'
@@ -35,25 +39,69 @@ from hcp.metrics import average_set_size
 from hcp.occ import SSCMetrics, grid_to_rows
 from hcp.tradeoff import gate_headroom
 
-#: The settings of docs/demo.md's table (overrides of the voxformer-like family's settings).
+#: The earlier voxformer-like family (dense queries, position channels, the two-level head at
+#: half width, inverse-frequency weights with the empty class x 8), base of the first table.
+DENSE_HALF_WIDTH = {"queries": "dense", "proposal_radius": 1, "position_channels": True,
+                    "head_levels": 2, "image_channels": 6, "hidden_channels": 8,
+                    "class_weighting": "inverse-frequency", "empty_weight": 8.0}
+_ISQRT = {"class_weighting": "inverse-sqrt", "empty_weight": 1.0}
+_DEPTH = {"queries": "depth"}
+_R0 = {"queries": "depth", "proposal_radius": 0}
+_FULL = {"image_channels": 12, "hidden_channels": 16}
+
+
+def _dense(overrides: dict) -> dict:
+    return {**DENSE_HALF_WIDTH, **overrides}
+
+
+#: The settings of docs/demo.md's two tables (overrides of the voxformer-like TrainConfig).
 DEFAULT_GRID = [
-    ["300 steps, inverse-sqrt (the earlier voxformer-like)",
-     {"steps": 300, "class_weighting": "inverse-sqrt", "empty_weight": 1.0}],
-    ["1000 steps, inverse-sqrt", {"class_weighting": "inverse-sqrt", "empty_weight": 1.0}],
-    ["1000 steps, inverse-sqrt, empty x 2", {"class_weighting": "inverse-sqrt",
-                                             "empty_weight": 2.0}],
-    ["1000 steps, inverse-frequency, empty x 1", {"empty_weight": 1.0}],
-    ["1000 steps, inverse-frequency, empty x 5", {"empty_weight": 5.0}],
-    ["1000 steps, inverse-frequency, empty x 8 (chosen)", {}],
-    ["1000 steps, inverse-frequency, empty x 12", {"empty_weight": 12.0}],
-    ["500 steps, inverse-frequency, empty x 8", {"steps": 500}],
-    ["700 steps, inverse-frequency, empty x 10", {"steps": 700, "empty_weight": 10.0}],
+    # Dense queries (every voxel in view samples the image), half width.
+    ["300 steps, inverse-sqrt", _dense({"steps": 300, **_ISQRT})],
+    ["1000 steps, inverse-sqrt", _dense(_ISQRT)],
+    ["1000 steps, inverse-sqrt, empty x 2", _dense({**_ISQRT, "empty_weight": 2.0})],
+    ["1000 steps, inverse-frequency, empty x 1", _dense({"empty_weight": 1.0})],
+    ["1000 steps, inverse-frequency, empty x 5", _dense({"empty_weight": 5.0})],
+    ["1000 steps, inverse-frequency, empty x 8 (the previous family)", _dense({})],
+    ["1000 steps, inverse-frequency, empty x 12", _dense({"empty_weight": 12.0})],
+    ["500 steps, inverse-frequency, empty x 8", _dense({"steps": 500})],
+    ["700 steps, inverse-frequency, empty x 10", _dense({"steps": 700, "empty_weight": 10.0})],
     ["1000 steps, inverse-frequency, empty x 3, depth errors x 30",
-     {"empty_weight": 3.0, "depth_error_scale": 30.0}],
-    ["1000 steps, inverse-frequency, empty x 8, 24 training scenes", {"n_train": 24}],
-    ["1000 steps, default widths (12 / 16), inverse-sqrt",
-     {"image_channels": 12, "hidden_channels": 16, "class_weighting": "inverse-sqrt",
-      "empty_weight": 1.0}],
+     _dense({"empty_weight": 3.0, "depth_error_scale": 30.0})],
+    ["1000 steps, inverse-frequency, empty x 8, 24 training scenes", _dense({"n_train": 24})],
+    ["1000 steps, default widths (12 / 16), inverse-sqrt", _dense({**_FULL, **_ISQRT})],
+    ["1000 steps, no position channels", _dense({"position_channels": False})],
+    # Depth queries (the image reaches only voxels near the voxelized depth).
+    ["radius 1", _dense(_DEPTH)],
+    ["radius 1, no position", _dense({**_DEPTH, "position_channels": False})],
+    ["radius 1, no position, empty x 3",
+     _dense({**_DEPTH, "position_channels": False, "empty_weight": 3.0})],
+    ["radius 1, no position, inverse-sqrt",
+     _dense({**_DEPTH, "position_channels": False, **_ISQRT})],
+    ["radius 1, no position, depth errors x 6",
+     _dense({**_DEPTH, "position_channels": False, "depth_error_scale": 6.0})],
+    ["radius 0", _dense(_R0)],
+    ["radius 0, no position", _dense({**_R0, "position_channels": False})],
+    ["radius 0, no position, empty x 4",
+     _dense({**_R0, "position_channels": False, "empty_weight": 4.0})],
+    ["radius 0, no position, depth errors x 30",
+     _dense({**_R0, "position_channels": False, "depth_error_scale": 30.0})],
+    ["radius 0, full width, depth errors x 30",
+     _dense({**_R0, **_FULL, "depth_error_scale": 30.0})],
+    ["radius 0, full width, 2500 steps, inverse-sqrt", _dense({**_R0, **_FULL, **_ISQRT,
+                                                               "steps": 2500})],
+    ["radius 0, full width, 2500 steps, inverse-sqrt, depth errors x 30",
+     _dense({**_R0, **_FULL, **_ISQRT, "steps": 2500, "depth_error_scale": 30.0})],
+    ["radius 0, no position, full width, 2500 steps, inverse-sqrt, depth errors x 30",
+     _dense({**_R0, **_FULL, **_ISQRT, "steps": 2500, "depth_error_scale": 30.0,
+             "position_channels": False})],
+    ["radius 0, no position, full width, inverse-sqrt, one-level head",
+     {"head_levels": 1, "position_channels": False}],
+    ["radius 0, no position, full width, inverse-sqrt, one-convolution head",
+     {"position_channels": False}],
+    ["radius 0, full width, inverse-sqrt, one-convolution head (chosen)", {}],
+    ["radius 0, full width, inverse-sqrt, one-convolution head, depth errors x 20",
+     {"depth_error_scale": 20.0}],
 ]
 
 _FRAMES: dict = {}
@@ -101,6 +149,8 @@ def evaluate_setting(task: tuple[str, dict, int]) -> dict:
     cal_p, cal_y = np.concatenate(probabilities[:half]), np.concatenate(labels[:half])
     test_p = np.concatenate(probabilities[half:])
     alpha = scaled_error_alpha(cal_p, cal_y, scale=0.86)
+    _, tie_counts = np.unique(cal_p, axis=0, return_counts=True)
+    largest_tie = float(tie_counts.max() / len(cal_p))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         headroom = gate_headroom(cal_p, cal_y, rare_classes=list(RARE_CLASSES), alpha=alpha,
@@ -120,6 +170,7 @@ def evaluate_setting(task: tuple[str, dict, int]) -> dict:
                 ("mIoU", "miou"))},
             "headroom": [round(float(v), 3) for v in headroom["cccp_mass_outside_gate"]],
             "AvgSize": {key: round(float(v), 3) for key, v in sizes.items()},
+            "largest_tie": round(largest_tie, 3),
             "train_seconds": round(seconds, 1)}
 
 

@@ -41,8 +41,9 @@ VARIANT_NAMES: tuple[str, ...] = tuple(name for name, _, _ in VARIANTS)
 #: error profile on SemanticKITTI (base IoU 44, mIoU 13, precision 62, recall 60) by honest
 #: means only (docs/demo.md, "Network families"), all on the network and its depth input: the
 #: image reaches only the voxels the depth puts points in (VoxFormer's depth-based query
-#: proposals, radius 0; the others get a learned mask token), no position channels, a 3D head
-#: of one full-resolution 3 x 3 x 3 convolution (no scene completion beyond its neighbours),
+#: proposals, radius 0; the others get a learned mask token, told apart by the two position
+#: channels as VoxFormer's by their positional embeddings), a 3D head of one full-resolution
+#: 3 x 3 x 3 convolution (no scene completion beyond its neighbours),
 #: 1000 steps (0.4 of the default budget), and a frozen depth model with 12 times the world's
 #: stereo disparity noise and bias (a monocular-like depth network, abs-rel error 0.16 against
 #: 0.045); only base and Depth-UP. Its geometry is then the depth's, as VoxFormer's is.
@@ -53,10 +54,17 @@ FAMILIES: dict[str, dict] = {
         "steps": 1000,
         "queries": "depth",
         "proposal_radius": 0,
-        "position_channels": False,
         "head_levels": 0,
         "depth_error_scale": 12.0,
     },
+}
+
+#: The error profile a family aims at: family -> {Table 1 metric: (target %, tolerance %)}.
+#: VoxFormer's base numbers on SemanticKITTI's validation set with the tolerances of the
+#: issue that asked for the family; the report says which metrics land inside.
+REFERENCE_PROFILES: dict[str, dict[str, tuple[float, float]]] = {
+    "voxformer-like": {"IoU": (44.0, 8.0), "mIoU": (13.0, 6.0), "Precision": (62.0, 12.0),
+                       "Recall": (60.0, 12.0)},
 }
 
 # Class-weighting rules of the occupancy networks' cross-entropy (TrainConfig.class_weighting;
