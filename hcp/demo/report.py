@@ -19,7 +19,7 @@ import torch
 from hcp.demo.config import RARE_CLASSES, VARIANTS, DemoConfig
 from hcp.demo.figures import PAPER_CLAIM
 from hcp.demo.per_scan import METHODS
-from hcp.demo.summary_section import summary_section
+from hcp.demo.summary_section import reference_profile, summary_section
 from hcp.demo.tables import (
     beyond_noise,
     concat,
@@ -187,6 +187,7 @@ class ReportWriter:
                                                                    group.iterrows(),
                                                                    strict=True)}
             self._family(family)["table1"] = summary
+            self._family(family)["reference_profile"] = reference_profile(family, summary)
             self._family(family)["seeds"] = sorted(set(int(s) for s in part["seed"]))
             verdicts.append(self._depth_up_verdict(family, part))
         self.summary["table1"] = self._family(self.first)["table1"]

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 
+from hcp.demo.config import REFERENCE_PROFILES
 from hcp.demo.figures import PAPER_CLAIM
 from hcp.demo.tables import beyond_noise, paired_change, signed, template
 from hcp.demo.tables import mean_std_cell as _ms
@@ -30,6 +31,7 @@ def summary_section(summary: dict, config, n_cal: int, n_test: int, claim_lines:
         families.append(template(
             "summary_family", family=family, iou=_ms(t1, "IoU", 1), miou=_ms(t1, "mIoU", 1),
             precision=_ms(t1, "Precision", 1), recall=_ms(t1, "Recall", 1),
+            reference=_reference_text(record.get("reference_profile")),
             headroom=record["headroom"]["cccp_mass_outside_gate"], **cell,
             floor_scene=_ms(floor["scene"], "CovGap"),
             floor_voxel=_ms(floor["voxel"], "CovGap"),
@@ -48,6 +50,43 @@ def summary_section(summary: dict, config, n_cal: int, n_test: int, claim_lines:
         paper_claim=PAPER_CLAIM,
         claim_lines="; ".join(line.lstrip("* ").rstrip(".")
                               for line in claim_lines) or "–")
+
+def reference_profile(family: str, table1: dict) -> dict | None:
+    """How the base network's Table 1 numbers sit against the family's reference profile.
+
+    ``{metric: {"value", "target", "tolerance", "inside"}}`` for the metrics of
+    :data:`~hcp.demo.config.REFERENCE_PROFILES` (``None`` for a family without one).
+
+    Examples
+    --------
+    >>> row = {"IoU": 45.0, "mIoU": 9.0, "Precision": 70.0, "Recall": 75.0}
+    >>> profile = reference_profile("voxformer-like", {"base": row})
+    >>> [(name, entry["inside"]) for name, entry in profile.items()]
+    [('IoU', True), ('mIoU', True), ('Precision', True), ('Recall', False)]
+    >>> reference_profile("default", {"base": row}) is None
+    True
+    """
+    targets = REFERENCE_PROFILES.get(family)
+    if targets is None or "base" not in table1:
+        return None
+    out = {}
+    for metric, (target, tolerance) in targets.items():
+        value = float(table1["base"][metric])
+        out[metric] = {"value": value, "target": target, "tolerance": tolerance,
+                       "inside": bool(abs(value - target) <= tolerance)}
+    return out
+
+
+def _reference_text(profile: dict | None) -> str:
+    if not profile:
+        return ""
+    inside = [m for m, e in profile.items() if e["inside"]]
+    targets = " / ".join(f"{e['target']:g} ± {e['tolerance']:g}" for e in profile.values())
+    verdict = ("all inside its band" if len(inside) == len(profile) else
+               f"inside its band: {', '.join(inside) or 'none'}")
+    return (f"; VoxFormer on SemanticKITTI, the target: {' / '.join(profile)} {targets} "
+            f"({verdict})")
+
 
 def _conclusion(family: str, record: dict) -> str:
     t2, head = record["table2"], record["headroom"]["cccp_mass_outside_gate"]
