@@ -21,6 +21,7 @@ from hcp.demo.figures import PAPER_CLAIM
 from hcp.demo.per_scan import METHODS
 from hcp.demo.summary_section import reference_profile, summary_section
 from hcp.demo.tables import (
+    SMALL_HEADROOM,
     beyond_noise,
     concat,
     json_ready,
@@ -50,8 +51,6 @@ __all__ = ["concat", "markdown_table", "mean_std_table", "ReportWriter", "summar
            "risk_figure_name", "template"]
 
 _METRICS = ("IoU", "Precision", "Recall", "mIoU")
-#: Headroom below this share of CCCP's set entries outside the gate counts as "near zero".
-SMALL_HEADROOM = 0.02
 
 
 def _names(classes) -> str:

@@ -12,7 +12,7 @@ import numpy as np
 
 from hcp.demo.config import REFERENCE_PROFILES
 from hcp.demo.figures import PAPER_CLAIM
-from hcp.demo.tables import beyond_noise, paired_change, signed, template
+from hcp.demo.tables import SMALL_HEADROOM, beyond_noise, paired_change, signed, template
 from hcp.demo.tables import mean_std_cell as _ms
 
 __all__ = ["summary_section"]
@@ -92,10 +92,10 @@ def _conclusion(family: str, record: dict) -> str:
     t2, head = record["table2"], record["headroom"]["cccp_mass_outside_gate"]
     change, std, n = paired_change(t2, "base/HCP", "base/CCCP")
     paper, paper_std, _ = paired_change(t2, "base/HCP paper", "base/CCCP")
-    name = ("conclusion_equal" if not beyond_noise(change, std, n, least=1.0) else
-            "conclusion_smaller" if change < 0 else "conclusion_larger")
-    text = template(name, family=family, change=signed(abs(change) if name !=
-                                                         "conclusion_equal" else change, std),
+    equal = not beyond_noise(change, std, n, least=1.0)
+    name = (("conclusion_equal" if head < SMALL_HEADROOM else "conclusion_equal_headroom")
+            if equal else "conclusion_smaller" if change < 0 else "conclusion_larger")
+    text = template(name, family=family, change=signed(change if equal else abs(change), std),
                     headroom=head, headroom_pct=100 * head,
                     hcp_gap=_ms(t2["base/HCP"], "CovGap"),
                     cccp_gap=_ms(t2["base/CCCP"], "CovGap"),

@@ -18,6 +18,10 @@ __all__ = ["template", "concat", "markdown_table", "mean_std_table", "mean_std_c
            "risk_figure_name", "unattainable_text"]
 
 
+#: Headroom below this share of CCCP's set entries outside the gate counts as "near zero".
+SMALL_HEADROOM = 0.02
+
+
 @functools.cache
 def _templates() -> dict[str, str]:
     text = resources.files("hcp.demo").joinpath("report_templates.md").read_text("utf-8")

@@ -206,6 +206,12 @@ def test_summary_schema_has_both_families_with_their_tables(small_summary):
         assert 0 <= record["headroom"]["cccp_mass_outside_gate"] <= 1
         assert 0 <= record["headroom"]["cccp_mass_unattainable"] <= 1
         assert isinstance(record["headroom"]["unattainable_classes"], dict)
+        profile = record["reference_profile"]
+        if family == "voxformer-like":
+            assert set(profile) == {"IoU", "mIoU", "Precision", "Recall"}
+            assert all(isinstance(entry["inside"], bool) for entry in profile.values())
+        else:
+            assert profile is None
         claim = summary["figure4"][family]
         assert claim == record["figure4"]
         for field in ("person_recall_gain_pct", "iou_change_pct", "iou_argmax", "iou_gate"):
