@@ -32,7 +32,7 @@ from hcp._validation import (
     row_sum_margin,
 )
 
-__all__ = ["PlaneRows", "plane_row_sums"]
+__all__ = ["PlaneRows", "plane_row_sums", "take_rows"]
 
 #: Below this fraction of kept voxels the kept rows are gathered and checked instead: summing
 #: every voxel of the planes then reads more than gathering the few kept ones.
@@ -150,3 +150,18 @@ class PlaneRows:
         if np.any(np.abs(sums) > tolerance - row_sum_margin(np.float16, self.planes.shape[0])):
             # a bad row: the ordinary check finds it and words the error
             check_probability_values(self.materialize(), name, offset)
+
+
+def take_rows(rows: np.ndarray | PlaneRows, index: np.ndarray) -> np.ndarray:
+    """The rows at positions ``index`` (integers) of an ``(n, K)`` array or of
+    :class:`PlaneRows`, as an array: ``np.take`` along the rows, several times faster than
+    fancy indexing (``rows[index]``) for short rows of many voxels.
+
+    Examples
+    --------
+    >>> take_rows(np.arange(6).reshape(3, 2), np.array([2, 0])).tolist()
+    [[4, 5], [0, 1]]
+    """
+    if isinstance(rows, PlaneRows):
+        return rows[index]
+    return np.take(rows, index, axis=0)

@@ -67,6 +67,10 @@ class CalibrationStage(ABC):
     #: device) and scores them there with the numpy path's values bit for bit. A stage without
     #: it is given host copies of a device array's rows (:func:`stage_rows`).
     any_namespace: bool = False
+    #: Set by :func:`run_stages`: every row is scored exactly once, in order, in this process
+    #: (a stage may then keep what a later stage of the same fit reads, or stop work it has
+    #: proved unneeded). Streaming and distributed runners leave it False.
+    single_pass: bool = False
 
     @abstractmethod
     def score_rows(
@@ -287,6 +291,7 @@ def run_stages(plan: Any, probabilities: Any, labels: Any, name: str = "X") -> N
             blocks = validated_blocks(probabilities, name, block_rows=LATER_BLOCK_ROWS,
                                       check=False)
         parts, counts = [], np.zeros(stage.n_groups, dtype=np.int64)
+        stage.single_pass = True
         for rows, block in blocks:
             scores, groups, tally = stage_rows(stage, block, labels[rows])
             if tally is not None:

@@ -104,13 +104,26 @@ def lac_scores(probabilities: Any, labels: Any = None) -> np.ndarray:
     if labels is None:
         return 1.0 - _as_float64(probabilities)
     probabilities = np.asarray(probabilities)
+    return lac_scores_of_rows(probabilities, np.arange(probabilities.shape[0]), labels)
+
+
+def lac_scores_of_rows(probabilities: np.ndarray, rows: np.ndarray, labels: Any) -> np.ndarray:
+    """:func:`lac_scores` of the rows ``rows`` of a numpy array (``labels``: theirs), without
+    gathering the rows: ``1 - p_y`` read at each row's label.
+
+    Examples
+    --------
+    >>> lac_scores_of_rows(np.array([[0.7, 0.3], [0.2, 0.8]]), np.array([1]), [0]).tolist()
+    [0.8]
+    """
     labels = np.asarray(labels, dtype=np.int64)
-    n, k = probabilities.shape
+    rows = np.asarray(rows, dtype=np.int64)
+    k = probabilities.shape[1]
     if probabilities.flags.c_contiguous:
-        # Flat gather: ~25 % faster than P[arange(n), labels] on (n, 20) rows.
-        picked = probabilities.reshape(-1)[np.arange(0, n * k, k, dtype=np.int64) + labels]
+        # Flat gather: ~25 % faster than P[rows, labels] on (n, 20) rows.
+        picked = probabilities.reshape(-1)[rows * k + labels]
     else:  # other layouts without a copy of the whole array
-        picked = probabilities[np.arange(n), labels]
+        picked = probabilities[rows, labels]
     return 1.0 - picked.astype(np.float64)
 
 

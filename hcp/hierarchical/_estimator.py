@@ -424,6 +424,20 @@ class HierarchicalConformalClassifier(ParamsMixin, SavedStateMixin, GateMixin, S
         fallback = self.fallback_classes_
         fallback_floors = lac_floors(self.fallback_thresholds_[fallback], dtype)[None, :]
 
+        def build_two_level(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+            # Every row compared once with the thresholds inside the gate (the background's
+            # never pass, a fallback class's is its CCCP threshold, applied everywhere), then
+            # the rows the gate does not flag keep the background and the fallback classes.
+            occupied = occupied_of(block)
+            sets = compare(block, np.empty(block.shape, dtype=bool) if out is None else out)
+            # the flag repeated along each row: a flat AND (a broadcast one is slow on short rows)
+            flags = np.repeat(occupied, block.shape[1]).reshape(block.shape)
+            if fallback.size:
+                flags |= ungated[None, :]
+            np.logical_and(sets, flags, out=sets)
+            sets[:, background] = ~occupied[:, None]
+            return sets
+
         def build(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
             occupied = occupied_of(block)
             sets = fill_background(np.empty(block.shape, dtype=bool) if out is None else out)
@@ -442,7 +456,8 @@ class HierarchicalConformalClassifier(ParamsMixin, SavedStateMixin, GateMixin, S
         gated_tree = bool(self.gated_nodes_.size)
         ungated = np.zeros(self.n_classes_, dtype=bool)
         ungated[fallback] = True
-        return build
+        background = np.flatnonzero(self.background_)
+        return build if gated_tree else build_two_level
 
     def _device_sets(self, dtype: np.dtype, xp: Any, device: Any):
         """The sets of device rows in one comparison each side of the gate."""

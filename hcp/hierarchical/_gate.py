@@ -19,7 +19,16 @@ from hcp.hierarchical import _EstimatorPart
 from hcp.score_objects import GeometricScore, geometric_score
 from hcp.scores import row_sum
 
-__all__ = ["GateMixin", "_gate_passes"]
+__all__ = ["GateMixin", "_gate_passes", "_unsure_rows"]
+
+
+def _unsure_rows(block: np.ndarray, background: np.ndarray, floor: float,
+                 floor_in_dtype: Any) -> np.ndarray:
+    """Positions of the rows whose background mass is below the screen's floor (the only
+    rows a label-free gate can flag, :meth:`GateMixin._mass_screen`)."""
+    if floor_in_dtype is not None:  # one comparison in the input dtype, no float64 copy
+        return np.flatnonzero(block[:, background[0]] < floor_in_dtype)
+    return np.flatnonzero(row_sum(block, background) < floor)
 
 
 def _gate_passes(gate: GeometricScore, rows: np.ndarray, rare: np.ndarray,
@@ -121,30 +130,21 @@ class GateMixin(_EstimatorPart):
             if xp is None:
                 return lambda block: np.ones(block.shape[0], dtype=bool)
             return lambda block: xp.ones(block.shape[0], dtype=xp.bool, device=device)
-        background = np.flatnonzero(self.background_)
-        n_background = background.shape[0]
-        n_other = self.n_classes_ - n_background
-        tolerance = SUM_TOLERANCE[np.dtype(dtype)]
-        margin = _MARGIN * (1.0 + abs(limit))
-        # Rows whose background mass reaches the floor provably score above the gate.
-        floor = gate.mass_floor(limit + margin, n_background, n_other, tolerance,
-                                float(self.epsilon))
+        background, floor, floor_in_dtype = self._mass_screen(gate, limit, dtype)
         if xp is not None:
             return self._device_gate(gate, limit, floor, dtype, xp, device)
-        floor_in_dtype = _float_floor(floor, dtype) if n_background == 1 else None
+        margin = _MARGIN * (1.0 + abs(limit))
         exact = self._gate_scorer()
-        estimate = gate.estimate(self.n_classes_, background, float(self.epsilon), tolerance)
+        estimate = gate.estimate(self.n_classes_, background, float(self.epsilon),
+                                 SUM_TOLERANCE[np.dtype(dtype)])
 
         def occupied(block: np.ndarray) -> np.ndarray:
-            if floor_in_dtype is not None:  # one comparison in the input dtype, no float64 copy
-                unsure = np.flatnonzero(block[:, background[0]] < floor_in_dtype)
-            else:
-                unsure = np.flatnonzero(row_sum(block, background) < floor)
+            unsure = _unsure_rows(block, background, floor, floor_in_dtype)
             result = np.zeros(block.shape[0], dtype=bool)
             if unsure.size == 0:
                 return result
             # every row unsure (a pass over the non-background voxels): no copy of the block
-            rows = block if unsure.size == block.shape[0] else block[unsure]
+            rows = block if unsure.size == block.shape[0] else np.take(block, unsure, axis=0)
             if estimate is not None:
                 # An estimate off the float64 score by less than its band: rows outside the
                 # band are decided by it, the few inside it are scored exactly.
@@ -161,6 +161,31 @@ class GateMixin(_EstimatorPart):
             return result
 
         return occupied
+
+    def _mass_screen(self, gate: GeometricScore, limit: float, dtype: np.dtype
+                     ) -> tuple[np.ndarray, float, Any]:
+        """The background-mass screen of a label-free gate with threshold ``limit``: the
+        background columns, the float64 mass floor from which every row provably scores above
+        the gate, and that floor in ``dtype`` where one background column decides (else
+        ``None``)."""
+        background = np.flatnonzero(self.background_)
+        n_background = background.shape[0]
+        margin = _MARGIN * (1.0 + abs(limit))
+        floor = gate.mass_floor(limit + margin, n_background, self.n_classes_ - n_background,
+                                SUM_TOLERANCE[np.dtype(dtype)], float(self.epsilon))
+        return background, floor, (_float_floor(floor, dtype) if n_background == 1 else None)
+
+    def _gate_screen(self, dtype: np.dtype) -> tuple[np.ndarray, float, Any] | None:
+        """What :meth:`_occupied_builder` screens rows of ``dtype`` with before it scores them
+        (:meth:`_mass_screen`: rows whose background mass reaches the floor are never
+        occupied), or ``None`` where it has no such screen (a floor or per-class gate, or a
+        gate that passes every row)."""
+        gate, rare = self._gate(), self.rare_classes_
+        thresholds = self.occupied_thresholds_[rare]
+        if gate.floors(thresholds, dtype) is not None or gate.per_class:
+            return None
+        limit = float(np.max(thresholds))
+        return None if limit == np.inf else self._mass_screen(gate, limit, dtype)
 
     def _per_class_gate(self, gate: GeometricScore, rare: np.ndarray, thresholds: np.ndarray):
         """The gate of a per-class score without floors: some rare class passes its own."""

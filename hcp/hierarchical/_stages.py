@@ -8,12 +8,14 @@ from typing import Any
 import numpy as np
 
 from hcp._array_api import device_of, foreign_namespace, from_numpy, numpy_dtype, to_numpy
-from hcp._sets import lac_floors
+from hcp._plane_rows import take_rows
 from hcp.alpha import semantic_alpha
 from hcp.calibration import CalibrationStage, float16_codes, group_counts
 from hcp.hierarchical import SIZE_MARGIN
+from hcp.hierarchical._gate import _unsure_rows
+from hcp.hierarchical._size import _SizeStage  # noqa: F401  (its home before _size)
 from hcp.quantile import conformal_rank, conformal_ranks, minimum_calibration_size
-from hcp.scores import lac_scores
+from hcp.scores import lac_scores, lac_scores_of_rows
 
 __all__ = ["_GeometricStage", "_SemanticStage", "_SizeStage", "_NodeGateStage", "_direct_ranks",
            "_rank_bumps", "_unreached_classes", "_rows_needed", "_warn_fallback"]
@@ -85,6 +87,11 @@ class _GeometricStage(CalibrationStage):
         return {"occupied_thresholds_": gates}
 
 
+#: At most this many rows flagged by the gate are kept in memory for the size stage (an
+#: in-memory fit holds its rows anyway; beyond this the size stage gates the rows itself).
+FLAGGED_ROWS = 1 << 22
+
+
 class _SemanticStage(CalibrationStage):
     """Algorithm 1, lines 6-16 (``rule="paper"``) or the direct rule: α_o^y of non-rare
     classes, α_s^y, and q_s^y on occupied rows.
@@ -105,6 +112,12 @@ class _SemanticStage(CalibrationStage):
         self.occupied_of: dict = {}  # occupied-mask functions per input dtype
         # Device rows are scored where they live, except through a tree's node gates.
         self.any_namespace = not model.gated_nodes_.size
+        # In one pass over rows in memory (single_pass), the rows the top gate flags, every
+        # label's (the size stage's gated entries): per block, None once not kept.
+        self.flagged: list | None = [] if (
+            self.with_fallback and model.rule == "direct") else None
+        self.n_flagged = 0
+        self.screens: dict = {}  # the gate's screen per input dtype
 
     def _with_fallback_rows(self, scores, row_labels, occupied):
         """Gated scores in groups ``y``; with the fallback, every score again in ``K + y``."""
@@ -114,20 +127,53 @@ class _SemanticStage(CalibrationStage):
                 np.concatenate([row_labels[occupied], row_labels + self.model.n_classes_]))
 
     def _gated(self, probabilities, labels):
-        """The non-background rows, their labels, which are predicted occupied, and the misses
-        per class."""
-        model = self.model
+        """The non-background rows (``None`` where not gathered), their positions and labels,
+        which are predicted occupied, and the misses per class."""
+        model, dtype = self.model, probabilities.dtype
+        if dtype not in self.occupied_of:
+            self.occupied_of[dtype] = model._occupied_builder(dtype)
         rows = np.flatnonzero(~model.background_[labels])
-        if probabilities.dtype not in self.occupied_of:
-            self.occupied_of[probabilities.dtype] = model._occupied_builder(probabilities.dtype)
-        block, row_labels = probabilities[rows], labels[rows]
-        occupied = self.occupied_of[probabilities.dtype](block)
+        row_labels = labels[rows]
+        block = None
+        if self.single_pass and self.flagged is not None and isinstance(probabilities,
+                                                                         np.ndarray):
+            occupied = self._flag_rows(probabilities)[rows]
+        else:
+            if self.single_pass:  # rows not kept whole: the size stage gates them itself
+                self.flagged = None
+            block = take_rows(probabilities, rows)
+            occupied = self.occupied_of[dtype](block)
         if model.gated_nodes_.size:  # a tree: every gate on the label's path must pass too
             inside = np.flatnonzero(occupied)
-            passes = model._path_passes(np.asarray(block[inside]))
+            passes = model._path_passes(take_rows(probabilities, rows[inside]))
             occupied[inside] = passes[np.arange(inside.shape[0]), row_labels[inside]]
         misses = np.bincount(row_labels[~occupied], minlength=model.n_classes_)
-        return block, row_labels, occupied, misses.astype(np.int64)
+        return block, rows, row_labels, occupied, misses.astype(np.int64)
+
+    def _flag_rows(self, probabilities: np.ndarray) -> np.ndarray:
+        """``(n,)`` bool: the top gate's decision on every row of an in-memory block (the rows
+        its screen leaves gated once), keeping the flagged rows for the size stage, which
+        then counts its gated entries on them alone. Stops keeping beyond
+        :data:`FLAGGED_ROWS` rows."""
+        dtype = probabilities.dtype
+        if dtype not in self.screens:
+            self.screens[dtype] = self.model._gate_screen(dtype)
+        screen = self.screens[dtype]
+        flags = np.zeros(probabilities.shape[0], dtype=bool)
+        if screen is not None:
+            unsure = _unsure_rows(probabilities, *screen)
+            candidates = take_rows(probabilities, unsure)
+        else:
+            unsure, candidates = np.arange(probabilities.shape[0]), probabilities
+        passed = np.flatnonzero(self.occupied_of[dtype](candidates))
+        flags[unsure[passed]] = True
+        flagged = take_rows(candidates, passed)
+        self.n_flagged += flagged.shape[0]
+        if self.flagged is not None and self.n_flagged > FLAGGED_ROWS:
+            self.flagged = None
+        elif self.flagged is not None:  # per block, in order: its row count and flagged rows
+            self.flagged.append((probabilities.shape[0], flagged))
+        return flags
 
     def label_mask(self):
         return ~self.model.background_
@@ -136,15 +182,17 @@ class _SemanticStage(CalibrationStage):
         xp = foreign_namespace(probabilities)
         if xp is not None:
             return self._device_rows(probabilities, labels, xp)
-        block, row_labels, occupied, misses = self._gated(probabilities, labels)
-        scores, groups = self._with_fallback_rows(lac_scores(block, row_labels), row_labels,
-                                                  occupied)
+        block, rows, row_labels, occupied, misses = self._gated(probabilities, labels)
+        scores = (lac_scores_of_rows(probabilities, rows, row_labels) if block is None
+                  else lac_scores(block, row_labels))
+        scores, groups = self._with_fallback_rows(scores, row_labels, occupied)
         return scores, groups, misses
 
     def _device_rows(self, probabilities, labels, xp):
         """:meth:`score_rows` of device rows, on the device: the gate's device builder and
         LAC scores ``1 - p_y`` (one correctly rounded subtraction, exact anywhere)."""
         model = self.model
+        self.flagged = None  # device rows: the size stage gates them itself
         device = device_of(probabilities)
         background = from_numpy(model.background_, xp, device)
         rows = xp.nonzero(~xp.take(background, labels))[0]
@@ -163,7 +211,9 @@ class _SemanticStage(CalibrationStage):
     def code_rows(self, probabilities, labels):
         if probabilities.dtype != np.float16:
             return None
-        block, row_labels, occupied, misses = self._gated(probabilities, labels)
+        block, rows, row_labels, occupied, misses = self._gated(probabilities, labels)
+        if block is None:
+            block = take_rows(probabilities, rows)
         codes, groups = self._with_fallback_rows(float16_codes(block, row_labels), row_labels,
                                                  occupied)
         return codes, groups, misses
@@ -252,101 +302,6 @@ class _SemanticStage(CalibrationStage):
                     finite, cccp, np.inf)))
                 self.cccp_thresholds = cccp
         return fitted
-
-
-class _SizeStage(CalibrationStage):
-    """The direct rule's last check (``unattainable="cccp"``): per candidate class, the set
-    entries its gated threshold and its CCCP threshold give on all calibration rows. A class
-    whose gated sets are larger than ``SIZE_MARGIN`` times its CCCP sets is calibrated without
-    the gate, like an unreachable one.
-
-    Nothing is selected: the counts are the stage's tally (``2K``: gated, then CCCP)."""
-
-    n_groups = 1
-
-    def __init__(self, model: Any, semantic: _SemanticStage):
-        self.model = model
-        self.tally_size = 2 * model.n_classes_
-        self.classes = semantic.size_candidates
-        self.gated = semantic.gated_thresholds[self.classes]
-        self.cccp = semantic.cccp_thresholds[self.classes]
-        self.fallback = semantic.fallback_thresholds
-        self.occupied_of: dict = {}
-        self.floors: dict = {}
-        self.any_namespace = not model.gated_nodes_.size  # as the semantic stage
-
-    def _floors(self, dtype):
-        if dtype not in self.floors:
-            # occupied_of first: Dask's threads share this stage, and a thread that finds the
-            # floors goes on to read occupied_of
-            self.occupied_of[dtype] = self.model._occupied_builder(dtype)
-            self.floors[dtype] = (lac_floors(self.gated, dtype), lac_floors(self.cccp, dtype))
-        return self.floors[dtype]
-
-    @staticmethod
-    def _passes(columns, floors):
-        """(n, m) bool: the candidate columns at or above their floors. float16 columns come
-        as their bit patterns with the sign bit dropped (-0.0 read as +0.0), whose order is
-        that of the non-negative float16 values: several times faster than numpy's float16
-        comparison."""
-        if columns.dtype != np.uint16:  # not float16 bit patterns: compare the values
-            return columns >= floors[None, :]
-        floor_bits = np.where(floors <= 0, 0, floors.astype(np.float16).view(np.uint16))
-        return columns >= floor_bits.astype(np.uint16)[None, :]
-
-    def score_rows(self, probabilities, labels):
-        xp = foreign_namespace(probabilities)
-        if xp is not None:
-            return self._device_rows(probabilities, xp)
-        k = self.model.n_classes_
-        gated_floors, cccp_floors = self._floors(probabilities.dtype)
-        columns = probabilities[:, self.classes]
-        if columns.dtype == np.float16:
-            columns = columns.view(np.uint16) & np.uint16(0x7FFF)
-        tally = np.zeros(2 * k, dtype=np.int64)
-        count = lambda passes: np.add.reduce(passes.view(np.uint8), axis=0,  # noqa: E731
-                                             dtype=np.int64)
-        tally[k + self.classes] = count(self._passes(columns, cccp_floors))
-        passing = self._passes(columns, gated_floors)
-        # The gate is evaluated only on rows where some candidate passes its gated floor.
-        rows = np.flatnonzero(np.add.reduce(passing.view(np.uint8), axis=1))
-        if rows.size:
-            kept = rows[self.occupied_of[probabilities.dtype](probabilities[rows])]
-            inside = passing[kept]
-            if self.model.gated_nodes_.size:  # a tree: the gates on each class's path too
-                path = self.model._path_passes(np.asarray(probabilities[kept]))
-                inside = inside & path[:, self.classes]
-            tally[self.classes] = count(inside)
-        return np.empty(0), None, tally
-
-    def _device_rows(self, probabilities, xp):
-        """The size tally of device rows, counted on the device (the same counts)."""
-        k = self.model.n_classes_
-        device = device_of(probabilities)
-        dtype = numpy_dtype(xp, probabilities.dtype)
-        gated_floors, cccp_floors = (from_numpy(f, xp, device)[None, :]
-                                     for f in self._floors(dtype))
-        occupied = self.model._occupied_builder(dtype, xp, device)(probabilities)
-        columns = xp.take(probabilities, from_numpy(self.classes, xp, device), axis=1)
-        inside = (columns >= gated_floors) & occupied[:, None]
-        tally = np.zeros(2 * k, dtype=np.int64)
-        tally[self.classes] = to_numpy(xp.sum(xp.astype(inside, xp.int64), axis=0))
-        tally[k + self.classes] = to_numpy(
-            xp.sum(xp.astype(columns >= cccp_floors, xp.int64), axis=0))
-        return np.empty(0), None, tally
-
-    def ranks(self, counts, tally):
-        return np.zeros(1, dtype=np.int64)
-
-    def finish(self, thresholds, counts, tally):
-        k = self.model.n_classes_
-        larger = tally[self.classes] > SIZE_MARGIN * tally[k + self.classes]
-        switched = self.classes[larger]
-        self.entries = {int(c): (int(tally[c]), int(tally[k + c])) for c in switched}
-        fallback = self.fallback.copy()
-        fallback[switched] = self.cccp[larger]
-        return {"fallback_thresholds_": fallback,
-                "fallback_classes_": np.flatnonzero(~np.isnan(fallback))}
 
 
 class _NodeGateStage(CalibrationStage):
