@@ -109,13 +109,18 @@ class Float32KL:
     With ``sum |p log p| <= (1 + tolerance) log K + 1/e`` this is
     ``u ((K + 18) S + (K + 3) |log ε| (1 + tolerance) + 4)``; ``band`` is 1024 times that
     (for K = 20, ε = 1e-3: 0.017), so a row decided by the estimate is decided exactly
-    however the platform's float32 logarithm rounds.
+    however the platform's float32 logarithm rounds. float16 rows look each term up by its bit
+    pattern instead (``q log q`` and ``q`` of every float16 value, rounded once from float64
+    to float32): each term is then off by at most ``u |p log p|``, within the bound above.
     """
 
     def __init__(self, n_classes: int, background: np.ndarray, log_epsilon: float,
                  tolerance: float):
         self.weights = np.zeros(n_classes, dtype=np.float32)
         self.weights[background] = -log_epsilon
+        self.background = np.asarray(background)
+        self.log_epsilon = log_epsilon
+        self._tables: tuple | None = None
         self.ones = np.ones(n_classes, dtype=np.float32)
         entropy = (1.0 + tolerance) * math.log(n_classes) + 1.0 / math.e
         background_term = abs(log_epsilon) * (1.0 + tolerance)
@@ -134,17 +139,32 @@ class Float32KL:
                 rows[start : start + BLOCK_ROWS])
         return out
 
+    def _float16_tables(self) -> tuple:
+        """Per float16 bit pattern (sign dropped, as the value is read): ``q log q`` and
+        ``q`` as float32, ``q`` the pattern's value (an exact float64), ``q log q`` rounded
+        from float64 (0 for ``q = 0``; patterns above the largest finite value hold NaN
+        products, which checked rows never reach)."""
+        if self._tables is None:
+            with np.errstate(all="ignore"):  # the patterns of inf and NaN
+                values = np.arange(1 << 15, dtype=np.uint16).view(np.float16).astype(
+                    np.float64)
+                plogp = np.where(values > 0, values * np.log(values), 0.0)
+                self._tables = (plogp.astype(np.float32), values.astype(np.float32))
+        return self._tables
+
     def _estimate(self, rows: np.ndarray) -> np.ndarray:
         if rows.dtype == np.float16:
-            # (bits << 13) read as float32 is the float16 value times 2^-112, exactly
-            # (subnormals included; the sign bit is dropped, so -0 reads as +0): several times
-            # faster than numpy's float16 conversion.
-            q = (rows.view(np.uint16) & np.uint16(0x7FFF)).astype(np.uint32)
-            q <<= np.uint32(13)
-            q = q.view(np.float32)
-            q *= np.float32(2.0**112)
-        else:
-            q = rows.astype(np.float32, copy=False)
+            # Each term looked up by its bit pattern: ``q log q`` rounded once to float32 (an
+            # error below the float32 logarithm's, which the band allows for), summed as below.
+            plogp, value = self._float16_tables()
+            bits = rows.view(np.uint16) & np.uint16(0x7FFF)
+            terms = np.take(plogp, bits)
+            total = terms @ self.ones
+            if self.background.size:
+                masses = np.take(value, bits[:, self.background])
+                total += masses @ self.weights[self.background]
+            return total
+        q = rows.astype(np.float32, copy=False)
         terms = np.maximum(q, np.finfo(np.float32).tiny)
         np.log(terms, out=terms)
         terms *= q

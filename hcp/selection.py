@@ -26,8 +26,8 @@ from hcp._validation import (
 )
 from hcp.calibration import N_CODES, CalibrationStage, group_counts, lac_code_scores
 
-__all__ = ["PassTask", "merge_partials", "run_stage", "validate_chunk", "FIRST", "HISTOGRAM",
-           "COLLECT"]
+__all__ = ["PassTask", "merge_partials", "run_stage", "select_from_codes", "validate_chunk",
+           "FIRST", "HISTOGRAM", "COLLECT"]
 
 _CODE_BITS = N_CODES.bit_length() - 1  # a group's codes are its bins g * N_CODES + code
 
@@ -211,6 +211,24 @@ def _select_weighted(values: np.ndarray, weights: np.ndarray, rank: int) -> floa
     order = np.argsort(values, kind="stable")
     position = int(np.searchsorted(np.cumsum(weights[order]), rank))
     return float(values[order[position]])
+
+
+def select_from_codes(codes: np.ndarray, counts: np.ndarray, ranks: np.ndarray) -> np.ndarray:
+    """Per group, the ``ranks[g]``-th smallest LAC score of the rows whose float16 codes
+    ``codes[g]`` counts (``(G, N_CODES)``): what the first pass of a coded stage selects
+    (``+inf`` where the rank exceeds the group's rows, NaN where it is below 1).
+
+    Examples
+    --------
+    >>> codes = np.zeros((1, N_CODES), dtype=np.int64)
+    >>> codes[0, np.array([0.25, 0.5], dtype=np.float16).view(np.uint16)] = [1, 2]
+    >>> select_from_codes(codes, np.array([3]), np.array([1])).tolist()
+    [0.5]
+    """
+    selection = _RadixSelection(codes.shape[0])
+    selection.start(np.asarray(counts), np.asarray(ranks))
+    _select_first_pass(selection, codes, None)
+    return selection.result
 
 
 def _select_first_pass(selection: _RadixSelection, codes: np.ndarray | None,

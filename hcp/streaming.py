@@ -15,7 +15,9 @@ values, so the first pass histograms the float16 bit pattern of ``p_y`` per grou
 (:func:`hcp.calibration.lac_code_scores`) and selects from it exactly. HCP's geometric level
 only scores rows of the rare classes; the first pass collects their float64 scores while there
 are at most ``max_candidates`` of them, and falls back to the radix passes above that. So for
-float16 input SCP and CCCP read the data once and HCP twice; for float32, 2 and 3 times.
+float16 input SCP and CCCP read the data once and HCP twice (its first pass also counts every
+class's codes of ``p_y``, so that the semantic pass counts the direct rule's size check too);
+for float32, 2 and 4 times (the size check is a pass of its own).
 
 A chunk may also be a :class:`hcp._plane_rows.PlaneRows` (what :func:`hcp.occ.fit_stream`
 makes of a float16 scan): its rows are checked and coded straight off the scan's class planes,

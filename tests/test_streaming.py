@@ -128,8 +128,10 @@ ESTIMATORS = {
 # Reads of each chunk with the default max_candidates (rare-class rows fit under the cap).
 # HCP's direct rule reads once more to compare its gated and CCCP set sizes.
 READS = {
-    np.float16: {"scp": 1, "scp-aps": 2, "cccp": 1, "hcp-kl": 3, "hcp-lac": 3,
-                 "hcp-occupied": 3},
+    # HCP: the first pass also counts every class's float16 codes, so the semantic pass
+    # counts the direct rule's size check too (no size pass of its own)
+    np.float16: {"scp": 1, "scp-aps": 2, "cccp": 1, "hcp-kl": 2, "hcp-lac": 2,
+                 "hcp-occupied": 2},
     np.float32: {"scp": 2, "scp-aps": 2, "cccp": 2, "hcp-kl": 4, "hcp-lac": 4,
                  "hcp-occupied": 4},
 }
@@ -161,7 +163,7 @@ def test_memory_cap_falls_back_to_the_radix_selection():
         chunks = CountingChunks(uneven_chunks(p, y, seed=5))
         streamed, memory = fit_both("hcp-kl", p, y, chunks, max_candidates=cap)
         assert streamed.to_json() == memory.to_json()
-        assert (chunks.per_chunk() > 3) == more_reads  # 3: the direct rule's size pass
+        assert (chunks.per_chunk() > 2) == more_reads  # 2: gate, then semantic and size
 
 
 @pytest.mark.filterwarnings("ignore:class .* is unattainable:UserWarning")

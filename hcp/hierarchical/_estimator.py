@@ -280,22 +280,28 @@ class HierarchicalConformalClassifier(ParamsMixin, SavedStateMixin, GateMixin, S
 
     def _stages(self, n_classes: int):
         # Stage 2 reads stage 1's thresholds, so it is built only when stage 1 is done.
+        geometric = None
         if self._scan_gated():
             self._install_scan_gates()
         else:
-            yield _GeometricStage(self)
+            # The direct rule's size check can be counted in the semantic pass once every
+            # class's CCCP threshold is known from the first one (float16 passes).
+            geometric = _GeometricStage(self, cccp_codes=(
+                self.rule == "direct" and self.unattainable == "cccp"
+                and not self.gated_nodes_.size))
+            yield geometric
         if self.gated_nodes_.size:
             yield _NodeGateStage(self)
         else:
             self.node_gate_thresholds_ = None
-        semantic = _SemanticStage(self)
+        semantic = _SemanticStage(self, None if geometric is None else geometric.cccp_thresholds)
         yield semantic
         size = None
         if semantic.size_candidates.size:
             size = _SizeStage(self, semantic)
             yield size
         # One warning, once every stage is done (the generator runs on to its end).
-        entries = size.entries if size is not None else {}
+        entries = size.entries if size is not None else semantic.size_entries
         if semantic.unreached.size or entries:
             _warn_fallback(self, semantic.unreached, entries)
 

@@ -20,11 +20,14 @@ import numpy as np
 from hcp._array_api import device_of, foreign_namespace, from_numpy, numpy_dtype, to_numpy
 from hcp._plane_rows import PlaneRows, take_rows
 from hcp._sets import lac_floors
-from hcp.calibration import CalibrationStage
+from hcp.calibration import N_CODES, CalibrationStage
 from hcp.hierarchical import SIZE_MARGIN
 from hcp.hierarchical._gate import _unsure_rows
+from hcp.quantile import conformal_ranks
+from hcp.selection import select_from_codes
 
-__all__ = ["_SizeStage", "column_counts", "count_at_least"]
+__all__ = ["CODE_BITS", "_SizeCounts", "_SizeStage", "_cccp_from_codes", "column_counts",
+           "count_at_least", "label_codes_of_rows"]
 
 #: Rows compared at a time by :func:`count_at_least` (a block of comparisons stays in cache).
 _COUNT_BLOCK_ROWS = 1 << 15
@@ -329,3 +332,115 @@ class _SizeStage(CalibrationStage):
         fallback[switched] = self.cccp[larger]
         return {"fallback_thresholds_": fallback,
                 "fallback_classes_": np.flatnonzero(~np.isnan(fallback))}
+
+
+def label_codes_of_rows(probabilities: Any, rows: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """The float16 bit patterns (uint16) of ``p_y`` of the rows ``rows`` (labels ``labels``)
+    of float16 rows (an array or :class:`hcp._plane_rows.PlaneRows`), gathered one value per
+    row."""
+    if isinstance(probabilities, PlaneRows) and probabilities._rows is None and (
+            probabilities.planes.flags.c_contiguous):
+        flat = probabilities.planes.view(np.uint16).reshape(-1)
+        position = labels.astype(np.intp)
+        position *= probabilities.planes.shape[1]
+        position += probabilities.index[rows]
+        return np.take(flat, position, mode="clip")
+    if isinstance(probabilities, PlaneRows):
+        probabilities = probabilities.materialize()
+    return probabilities[rows, labels].view(np.uint16)
+
+
+def _cccp_from_codes(model: Any, tally: np.ndarray) -> np.ndarray:
+    """Every non-background class's CCCP threshold (``1 - p_y`` at its conformal rank among
+    its rows) from the counts of (class, float16 code of ``p_y``), selected as the semantic
+    stage's fallback groups are from their codes (:func:`hcp.selection.select_from_codes`);
+    NaN for the background."""
+    k = model.n_classes_
+    table = tally.reshape(k, N_CODES)
+    counts = table.sum(axis=1)
+    alphas = np.where(model.background_, np.nan, model.alpha_)
+    return select_from_codes(table, counts, conformal_ranks(counts, alphas))
+
+
+class _SizeCounts:
+    """The size check's counts taken in the semantic pass (float16 rows, no tree gates).
+
+    Given every class's CCCP threshold from the first pass (``cccp_hint``), each chunk adds,
+    for every non-background class ``c`` with a finite one, its CCCP set entries (rows with
+    ``p_c`` at or above the CCCP floor, :func:`hcp.hierarchical._size.count_at_least`) and,
+    over the rows the top gate flags (every label's), the counts of the float16 codes of
+    ``p_c``: once the gated thresholds are selected, the gated set entries are the counts at
+    codes from the gated floor up. The tally is ``[CCCP entries (m), code counts (K x 2^16),
+    chunks not counted (1)]``. :meth:`decide` accepts the counts only where every chunk was
+    counted and the first pass's CCCP thresholds equal the semantic pass's own: then its
+    decisions are the size stage's, exactly; otherwise the size stage runs as a pass of its
+    own."""
+
+    def __init__(self, model: Any, cccp_hint: np.ndarray):
+        self.model = model
+        self.hint = cccp_hint
+        self.classes = np.flatnonzero(~model.background_ & np.isfinite(cccp_hint))
+        self.floors = lac_floors(cccp_hint[self.classes], np.float16)
+        self.others = np.flatnonzero(~model.background_)
+        self.tally_size = self.classes.shape[0] + model.n_classes_ * N_CODES + 1
+        self.screens: dict = {}
+
+    def rows(self, probabilities, labels, labelled, flags, occupied_of) -> np.ndarray:
+        """This chunk's tally: ``labelled`` are its non-background rows and ``flags`` which of
+        them the gate flags; its background rows the gate flags are found here."""
+        tally = np.zeros(self.tally_size, dtype=np.int64)
+        if probabilities.dtype != np.float16:
+            tally[-1] = 1  # no float16 codes: the size stage counts these rows
+            return tally
+        m = self.classes.shape[0]
+        tally[:m] = count_at_least(probabilities, self.classes, self.floors)
+        background = np.flatnonzero(self.model.background_[labels])
+        screen = self.screens.get(probabilities.dtype, False)
+        if screen is False:
+            screen = self.screens[probabilities.dtype] = self.model._gate_screen(np.float16)
+        if screen is not None and screen[2] is not None and isinstance(probabilities,
+                                                                        PlaneRows):
+            planes, index = probabilities.planes, probabilities.index
+            column = np.take(planes[screen[0][0]], index[background])
+            bound = np.float16(screen[2]).view(np.int16)
+            background = background[column.view(np.int16) < bound]
+        elif screen is not None:
+            background = background[_unsure_rows(take_rows(probabilities, background),
+                                                 *screen)]
+        candidates = take_rows(probabilities, background)
+        # the flagged rows class by class: one column of codes at a time (the gathered rows
+        # of class planes are F-ordered: each column is contiguous)
+        counts = tally[m:-1].reshape(-1, N_CODES)
+        for rows, passed in ((labelled, flags), (candidates, occupied_of(candidates))):
+            if not passed.any():
+                continue
+            codes = np.take(rows.view(np.uint16), np.flatnonzero(passed), axis=0)
+            codes &= np.uint16(0x7FFF)  # -0.0 counted as +0.0, as the size stage reads it
+            for c in self.others.tolist():
+                counts[c, : 1 << 15] += np.bincount(codes[:, c], minlength=1 << 15)
+        return tally
+
+    def decide(self, candidates: np.ndarray, gated: np.ndarray, cccp: np.ndarray,
+               tally: np.ndarray) -> tuple[np.ndarray, dict] | None:
+        """The candidates that fall back by size and their entries (as
+        :class:`hcp.hierarchical._size._SizeStage`), or ``None`` where the counts of this pass
+        cannot tell (the size stage then counts)."""
+        m = self.classes.shape[0]
+        if tally[-1] or not np.isin(candidates, self.classes).all() or not np.array_equal(
+                self.hint[candidates], cccp[candidates]):
+            return None
+        k = self.model.n_classes_
+        codes = tally[m:-1].reshape(k, N_CODES)
+        floors = lac_floors(gated[candidates], np.float16)
+        bits = np.where(floors <= 0, 0, floors.astype(np.float16).view(np.uint16))
+        inside = np.array([codes[c, int(b):].sum() for c, b in
+                           zip(candidates.tolist(), bits.tolist(), strict=True)], dtype=np.int64)
+        without = tally[:m][np.searchsorted(self.classes, candidates)]
+        larger = inside > SIZE_MARGIN * without
+        entries = {int(c): (int(g), int(w)) for c, g, w in
+                   zip(candidates[larger], inside[larger], without[larger], strict=True)}
+        return candidates[larger], entries
+
+
+#: Bits of a float16 code (a class's codes are its bins ``c * N_CODES + code``).
+CODE_BITS = N_CODES.bit_length() - 1

@@ -10,10 +10,16 @@ import numpy as np
 from hcp._array_api import device_of, foreign_namespace, from_numpy, numpy_dtype, to_numpy
 from hcp._plane_rows import take_rows
 from hcp.alpha import semantic_alpha
-from hcp.calibration import CalibrationStage, float16_codes, group_counts
+from hcp.calibration import N_CODES, CalibrationStage, float16_codes, group_counts
 from hcp.hierarchical import SIZE_MARGIN
 from hcp.hierarchical._gate import _unsure_rows
-from hcp.hierarchical._size import _SizeStage  # noqa: F401  (its home before _size)
+from hcp.hierarchical._size import (  # noqa: F401  (_SizeStage: its home before _size)
+    CODE_BITS,
+    _cccp_from_codes,
+    _SizeCounts,
+    _SizeStage,
+    label_codes_of_rows,
+)
 from hcp.quantile import conformal_rank, conformal_ranks, minimum_calibration_size
 from hcp.scores import lac_scores, lac_scores_of_rows
 
@@ -27,12 +33,18 @@ class _GeometricStage(CalibrationStage):
     collect_first = True  # rare-class rows: a few per 10^4 voxels
     codes_plane_rows = scores_plane_rows = True  # both index the rare-class rows
 
-    def __init__(self, model: Any):
+    def __init__(self, model: Any, cccp_codes: bool = False):
         self.model = model
         self.n_groups = model.rare_classes_.shape[0]
         self.position = np.full(model.n_classes_, -1, dtype=np.int64)
         self.position[model.rare_classes_] = np.arange(self.n_groups)
         self.scorer = model._gate_scorer()  # picklable, checked once
+        # Passes over float16 chunks (cccp_codes): the code of p_y of every non-background
+        # row per class, so that every class's CCCP threshold is known after this pass and
+        # the semantic pass can count the size check's set entries (see _SemanticStage).
+        self.cccp_codes = cccp_codes
+        self.tally_size = model.n_classes_ * N_CODES if cccp_codes else 0
+        self.cccp_thresholds: np.ndarray | None = None
 
     def _rows(self, labels: np.ndarray) -> np.ndarray:
         """The rows labelled with a rare class."""
@@ -59,7 +71,20 @@ class _GeometricStage(CalibrationStage):
         rows = self._rows(labels)
         groups = self.position[labels[rows]]
         scores = self.scorer(probabilities[rows], labels[rows])
-        return scores, groups, None
+        return scores, groups, self._code_tally(probabilities, labels)
+
+    def _code_tally(self, probabilities, labels):
+        """``(K * N_CODES,)`` counts of (label, float16 code of ``p_y``) over the
+        non-background rows (``None``: not counted, for rows that are not float16)."""
+        if not self.cccp_codes or self.single_pass or probabilities.dtype != np.float16:
+            return None
+        rows = np.flatnonzero(~self.model.background_[labels])
+        row_labels = labels[rows]
+        codes = label_codes_of_rows(probabilities, rows, row_labels)
+        index = row_labels.astype(np.intp)
+        index <<= CODE_BITS
+        index |= codes
+        return np.bincount(index, minlength=self.tally_size)
 
     def label_mask(self):
         return self.model.is_rare_
@@ -69,7 +94,8 @@ class _GeometricStage(CalibrationStage):
             return None
         rows = self._rows(labels)
         codes = self.model._gate().float16_codes(probabilities[rows], labels[rows])
-        return None if codes is None else (codes, self.position[labels[rows]], None)
+        return None if codes is None else (codes, self.position[labels[rows]],
+                                           self._code_tally(probabilities, labels))
 
     def ranks(self, counts, tally):
         missing = self.model.rare_classes_[counts == 0]
@@ -84,6 +110,8 @@ class _GeometricStage(CalibrationStage):
         model = self.model
         gates = np.full(model.n_classes_, np.nan)
         gates[model.rare_classes_] = thresholds
+        if self.cccp_codes and tally is not None and np.any(tally):
+            self.cccp_thresholds = _cccp_from_codes(model, np.asarray(tally))
         return {"occupied_thresholds_": gates}
 
 
@@ -104,11 +132,19 @@ class _SemanticStage(CalibrationStage):
 
     codes_plane_rows = scores_plane_rows = True  # both index the non-background rows
 
-    def __init__(self, model: Any):
+    def __init__(self, model: Any, cccp_hint: np.ndarray | None = None):
         self.model = model
         self.with_fallback = model.unattainable == "cccp"
         self.n_groups = model.n_classes_ * (2 if self.with_fallback else 1)
         self.tally_size = model.n_classes_
+        # With every class's CCCP threshold from the first pass (cccp_hint, float16 passes),
+        # this pass also counts the size check's entries: see _SizeCounts.
+        self.size_counts = None
+        if (cccp_hint is not None and self.with_fallback and model.rule == "direct"
+                and not model.gated_nodes_.size):
+            self.size_counts = _SizeCounts(model, cccp_hint)
+            self.tally_size += self.size_counts.tally_size
+        self.size_entries: dict = {}
         self.occupied_of: dict = {}  # occupied-mask functions per input dtype
         # Device rows are scored where they live, except through a tree's node gates.
         self.any_namespace = not model.gated_nodes_.size
@@ -176,7 +212,18 @@ class _SemanticStage(CalibrationStage):
         return flags
 
     def label_mask(self):
-        return ~self.model.background_
+        # counting the size check's entries reads every row
+        return None if self.size_counts is not None else ~self.model.background_
+
+    def _tally(self, probabilities, labels, block, rows, occupied, misses):
+        """The misses, and with :class:`_SizeCounts` the size check's counts of these rows."""
+        if self.size_counts is None:
+            return misses
+        occupied_of = self.occupied_of[probabilities.dtype]
+        if block is None:
+            block = take_rows(probabilities, rows)
+        return np.concatenate([misses, self.size_counts.rows(
+            probabilities, labels, block, occupied, occupied_of)])
 
     def score_rows(self, probabilities, labels):
         xp = foreign_namespace(probabilities)
@@ -185,8 +232,9 @@ class _SemanticStage(CalibrationStage):
         block, rows, row_labels, occupied, misses = self._gated(probabilities, labels)
         scores = (lac_scores_of_rows(probabilities, rows, row_labels) if block is None
                   else lac_scores(block, row_labels))
+        tally = self._tally(probabilities, labels, block, rows, occupied, misses)
         scores, groups = self._with_fallback_rows(scores, row_labels, occupied)
-        return scores, groups, misses
+        return scores, groups, tally
 
     def _device_rows(self, probabilities, labels, xp):
         """:meth:`score_rows` of device rows, on the device: the gate's device builder and
@@ -214,16 +262,17 @@ class _SemanticStage(CalibrationStage):
         block, rows, row_labels, occupied, misses = self._gated(probabilities, labels)
         if block is None:
             block = take_rows(probabilities, rows)
+        tally = self._tally(probabilities, labels, block, rows, occupied, misses)
         codes, groups = self._with_fallback_rows(float16_codes(block, row_labels), row_labels,
                                                  occupied)
-        return codes, groups, misses
+        return codes, groups, tally
 
     def _levels(self, counts, tally):
         """Per class: the gated rows, all rows, the plug-in α_o^y and Proposition 1's α_s^y
         (a function of the counts and the misses: nothing is stored)."""
         model = self.model
         k = model.n_classes_
-        hits, misses = counts[:k], tally
+        hits, misses = counts[:k], tally[:k]
         total = hits + misses
         occupied_alpha = model.occupied_alpha_.copy()
         # A gate chosen over scans (occupied_risk) has no voxel-level α_o: its rare classes
@@ -284,7 +333,7 @@ class _SemanticStage(CalibrationStage):
         fallback = np.full(k, np.nan)
         fitted = {"occupied_alpha_": occupied_alpha, "semantic_alpha_": semantic,
                   "semantic_thresholds_": gated, "occupied_hits_": counts[:k].copy(),
-                  "occupied_misses_": tally, "fallback_thresholds_": fallback,
+                  "occupied_misses_": tally[:k].copy(), "fallback_thresholds_": fallback,
                   "fallback_classes_": np.zeros(0, dtype=np.int64)}
         # What the size stage reads (this stage's own state, not the model's).
         self.size_candidates = np.zeros(0, dtype=np.int64)
@@ -301,6 +350,14 @@ class _SemanticStage(CalibrationStage):
                 self.size_candidates = np.flatnonzero(finite & (gated > np.where(
                     finite, cccp, np.inf)))
                 self.cccp_thresholds = cccp
+                if self.size_counts is not None and self.size_candidates.size:
+                    decided = self.size_counts.decide(self.size_candidates, gated, cccp,
+                                                      np.asarray(tally[k:]))
+                    if decided is not None:  # no size pass: the counts of this one decide
+                        switched, self.size_entries = decided
+                        fallback[switched] = cccp[switched]
+                        fitted["fallback_classes_"] = np.flatnonzero(~np.isnan(fallback))
+                        self.size_candidates = np.zeros(0, dtype=np.int64)
         return fitted
 
 
@@ -420,3 +477,4 @@ def _warn_fallback(model: Any, unreached: np.ndarray,
             "(fallback_classes_)" if model.unattainable == "cccp" else
             "kept in every gated row (unattainable='keep'): coverage at most the gate recall")
     warnings.warn("; ".join(parts) + f"; {then}", UserWarning, stacklevel=4)
+

@@ -227,8 +227,9 @@ def fit_stream(estimator: Any, scans: Iterable, *, logits: bool = False,
         ``(probs, labels, valid)``
         Read more than once (a list of memory maps, or :class:`LazyScans` over file paths):
         float16 scans are read once for SCP and CCCP (LAC score) and twice for HCP; float32
-        scans twice and three times. HCP with ``occupied_risk`` reads them once for the
-        per-scan gate (:func:`hcp.occ.risk.hcp_gate_curves`), then for its semantic level.
+        scans twice and four times (HCP's size check: a pass of its own). HCP with
+        ``occupied_risk`` reads them once for the per-scan gate
+        (:func:`hcp.occ.risk.hcp_gate_curves`), then for its semantic level.
         Passes after the first gather only the voxels their stage uses (HCP: the rare
         classes, then the non-background classes).
     logits : bool

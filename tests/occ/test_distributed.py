@@ -284,9 +284,10 @@ def six_class_scans(n_scans: int, seed: int, dtype, ignored: float = 0.0):
 
 @pytest.mark.filterwarnings("ignore:class .* is unattainable:UserWarning")
 @pytest.mark.parametrize("as_scans", [True, False])
-# hcp-kl: one pass more, the direct rule's size check (hcp-lac's data has no class to check)
+# float16 HCP: the gate's pass, then the semantic pass, which also counts the direct rule's
+# size check; float32 hcp-kl: a size pass of its own
 @pytest.mark.parametrize("name, dtype, reads", [
-    ("scp", np.float16, 1), ("cccp", np.float16, 1), ("hcp-kl", np.float16, 3),
+    ("scp", np.float16, 1), ("cccp", np.float16, 1), ("hcp-kl", np.float16, 2),
     ("hcp-lac", np.float16, 2), ("scp", np.float32, 2), ("hcp-kl", np.float32, 4),
 ])
 def test_passes_read_each_scan_once_or_twice_for_float16(name, dtype, reads, as_scans):
