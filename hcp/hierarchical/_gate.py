@@ -171,9 +171,17 @@ class GateMixin(_EstimatorPart):
         background = np.flatnonzero(self.background_)
         n_background = background.shape[0]
         margin = _MARGIN * (1.0 + abs(limit))
-        floor = gate.mass_floor(limit + margin, n_background, self.n_classes_ - n_background,
-                                SUM_TOLERANCE[np.dtype(dtype)], float(self.epsilon))
-        return background, floor, (_float_floor(floor, dtype) if n_background == 1 else None)
+        # a search over float64 values: done once per gate, score, ε and dtype (every stage
+        # and every predict call asks again)
+        key = (gate, limit, n_background, self.n_classes_, float(self.epsilon), np.dtype(dtype))
+        cache = self.__dict__.setdefault("_mass_floors", {})
+        if key not in cache:
+            floor = gate.mass_floor(limit + margin, n_background, self.n_classes_ - n_background,
+                                    SUM_TOLERANCE[np.dtype(dtype)], float(self.epsilon))
+            cache.clear()  # one gate at a time
+            cache[key] = (floor, _float_floor(floor, dtype) if n_background == 1 else None)
+        floor, floor_in_dtype = cache[key]
+        return background, floor, floor_in_dtype
 
     def _gate_screen(self, dtype: np.dtype) -> tuple[np.ndarray, float, Any] | None:
         """What :meth:`_occupied_builder` screens rows of ``dtype`` with before it scores them
