@@ -28,7 +28,7 @@ import numpy as np
 
 from hcp._array_api import foreign_namespace, sorted_group_counts, to_numpy
 from hcp._plane_rows import PlaneRows
-from hcp._validation import validated_blocks
+from hcp._validation import BLOCK_ROWS, validated_blocks
 from hcp.quantile import kth_smallest_by_group
 from hcp.scores import lac_scores
 
@@ -71,6 +71,10 @@ class CalibrationStage(ABC):
     #: (a stage may then keep what a later stage of the same fit reads, or stop work it has
     #: proved unneeded). Streaming and distributed runners leave it False.
     single_pass: bool = False
+    #: Rows per validated block when this stage is the first (``None``: the validation's
+    #: cache-sized block). A stage that scores a few rows of each block (HCP's rare classes)
+    #: takes larger blocks: fewer calls, each still validated in cache-sized pieces.
+    first_block_rows: int | None = None
 
     @abstractmethod
     def score_rows(
@@ -286,7 +290,8 @@ def run_stages(plan: Any, probabilities: Any, labels: Any, name: str = "X") -> N
         if device:
             blocks: Any = [(slice(None), probabilities)]
         elif index == 0:
-            blocks = validated_blocks(probabilities, name)
+            blocks = validated_blocks(probabilities, name,
+                                      block_rows=stage.first_block_rows or BLOCK_ROWS)
         else:
             blocks = validated_blocks(probabilities, name, block_rows=LATER_BLOCK_ROWS,
                                       check=False)

@@ -10,7 +10,13 @@ import numpy as np
 from hcp._array_api import device_of, foreign_namespace, from_numpy, numpy_dtype, to_numpy
 from hcp._plane_rows import take_rows
 from hcp.alpha import semantic_alpha
-from hcp.calibration import N_CODES, CalibrationStage, float16_codes, group_counts
+from hcp.calibration import (
+    LATER_BLOCK_ROWS,
+    N_CODES,
+    CalibrationStage,
+    float16_codes,
+    group_counts,
+)
 from hcp.hierarchical import SIZE_MARGIN
 from hcp.hierarchical._gate import _unsure_rows
 from hcp.hierarchical._size import (  # noqa: F401  (_SizeStage: its home before _size)
@@ -32,6 +38,7 @@ class _GeometricStage(CalibrationStage):
 
     collect_first = True  # rare-class rows: a few per 10^4 voxels
     codes_plane_rows = scores_plane_rows = True  # both index the rare-class rows
+    first_block_rows = LATER_BLOCK_ROWS  # in memory: a few rows of each block scored
 
     def __init__(self, model: Any, cccp_codes: bool = False):
         self.model = model
