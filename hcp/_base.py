@@ -32,6 +32,7 @@ from hcp._groups import (
     warn_fallback,
 )
 from hcp._validation import (
+    BLOCK_ROWS,
     as_probability_array,
     check_calibration_rows,
     check_estimator_classes,
@@ -56,6 +57,10 @@ class ConformalClassifierMixin(BaseEstimator):
     """
 
     _fitted_attributes: tuple[str, ...] = ()
+    #: Rows per validated block of ``predict_set`` and friends (an estimator whose per-block
+    #: work has many steps takes larger blocks: fewer calls, each validated in cache-sized
+    #: pieces).
+    _predict_block_rows: int = BLOCK_ROWS
 
     # -- probabilities and labels --------------------------------------------------------
     def _raw_probabilities(self, X: Any) -> tuple[Any, str]:
@@ -114,7 +119,8 @@ class ConformalClassifierMixin(BaseEstimator):
         build = getattr(self, builder_name)(probabilities.dtype)
         shape = (probabilities.shape[0],) if width is None else (probabilities.shape[0], width)
         out = np.empty(shape, dtype=bool)
-        for rows, block in validated_blocks(probabilities, name):
+        for rows, block in validated_blocks(probabilities, name,
+                                            block_rows=self._predict_block_rows):
             if width is None:
                 out[rows] = build(block)
             else:  # set builders write their block of sets in place

@@ -20,6 +20,7 @@ from hcp._hierarchical_groups import (
     grouped_stages,
 )
 from hcp._sets import FloorComparison, RowFill, lac_floors
+from hcp._validation import BLOCK_ROWS
 from hcp.hierarchical._gate import GateMixin
 from hcp.hierarchical._params import ParamsMixin
 from hcp.hierarchical._scan_gate import ScanGateMixin
@@ -230,6 +231,8 @@ class HierarchicalConformalClassifier(ParamsMixin, SavedStateMixin, GateMixin, S
     _optional_fitted_attributes = ("node_gate_thresholds_", *GROUP_ATTRIBUTES,
                                    *GROUP_EXTRA_ATTRIBUTES)
     _supports_groups = True
+    #: The gate's screen, estimate and exact rescoring per block: twice the usual rows.
+    _predict_block_rows = 2 * BLOCK_ROWS
     node_gate_thresholds_: np.ndarray | None
     #: The group models of a fit with groups (rebuilt from group_fitted_ after loading).
     _group_models: list | None = None
