@@ -154,8 +154,9 @@ class PlaneRows:
 
 def take_rows(rows: np.ndarray | PlaneRows, index: np.ndarray) -> np.ndarray:
     """The rows at positions ``index`` (integers) of an ``(n, K)`` array or of
-    :class:`PlaneRows`, as an array: ``np.take`` along the rows, several times faster than
-    fancy indexing (``rows[index]``) for short rows of many voxels.
+    :class:`PlaneRows`, as an array: ``np.take`` along the rows of a C-ordered array (several
+    times faster than fancy indexing, ``rows[index]``, for short rows), along the columns of an
+    F-ordered one (the rows of a volume's class planes; the result is F-ordered too).
 
     Examples
     --------
@@ -164,4 +165,8 @@ def take_rows(rows: np.ndarray | PlaneRows, index: np.ndarray) -> np.ndarray:
     """
     if isinstance(rows, PlaneRows):
         return rows[index]
-    return np.take(rows, index, axis=0)
+    if rows.flags.c_contiguous:
+        return np.take(rows, index, axis=0)
+    if rows.flags.f_contiguous:  # columns contiguous: gathered column by column
+        return np.take(rows.T, index, axis=1).T
+    return rows[index]

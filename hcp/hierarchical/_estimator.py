@@ -466,7 +466,17 @@ class HierarchicalConformalClassifier(ParamsMixin, SavedStateMixin, GateMixin, S
         ungated = np.zeros(self.n_classes_, dtype=bool)
         ungated[fallback] = True
         background = np.flatnonzero(self.background_)
-        return build if gated_tree else build_two_level
+        if gated_tree:
+            return build
+
+        def build_by_layout(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+            # a strided block (a volume's transposed planes) is compared row by row only where
+            # the gate flags: the whole-block comparison pays for the strides on every row
+            if block.flags.c_contiguous:
+                return build_two_level(block, out)
+            return build(block, out)
+
+        return build_by_layout
 
     def _device_sets(self, dtype: np.dtype, xp: Any, device: Any):
         """The sets of device rows in one comparison each side of the gate."""

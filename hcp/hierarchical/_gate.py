@@ -14,6 +14,7 @@ from hcp._array_api import (
 )
 from hcp._gate_bounds import SCREEN_MARGIN as _MARGIN
 from hcp._gate_bounds import float_floor as _float_floor
+from hcp._plane_rows import take_rows
 from hcp._validation import SUM_TOLERANCE
 from hcp.hierarchical import _EstimatorPart
 from hcp.score_objects import GeometricScore, geometric_score
@@ -144,7 +145,7 @@ class GateMixin(_EstimatorPart):
             if unsure.size == 0:
                 return result
             # every row unsure (a pass over the non-background voxels): no copy of the block
-            rows = block if unsure.size == block.shape[0] else np.take(block, unsure, axis=0)
+            rows = block if unsure.size == block.shape[0] else take_rows(block, unsure)
             if estimate is not None:
                 # An estimate off the float64 score by less than its band: rows outside the
                 # band are decided by it, the few inside it are scored exactly.

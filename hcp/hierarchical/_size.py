@@ -269,10 +269,10 @@ class _SizeStage(CalibrationStage):
         # The gate is evaluated only on rows where some candidate passes its gated floor.
         some = np.flatnonzero(passing.any(axis=1))
         if some.size:
-            kept = some[self.occupied_of[dtype](np.take(rows, some, axis=0))]
+            kept = some[self.occupied_of[dtype](take_rows(rows, some))]
             inside = passing[kept]
             if self.model.gated_nodes_.size:  # a tree: the gates on each class's path too
-                path = self.model._path_passes(np.take(rows, kept, axis=0))
+                path = self.model._path_passes(take_rows(rows, kept))
                 inside = inside & path[:, self.classes]
             tally[self.classes] = column_counts(inside)
         return np.empty(0), None, tally
@@ -414,7 +414,7 @@ class _SizeCounts:
         for rows, passed in ((labelled, flags), (candidates, occupied_of(candidates))):
             if not passed.any():
                 continue
-            codes = np.take(rows.view(np.uint16), np.flatnonzero(passed), axis=0)
+            codes = take_rows(rows.view(np.uint16), np.flatnonzero(passed))
             codes &= np.uint16(0x7FFF)  # -0.0 counted as +0.0, as the size stage reads it
             for c in self.others.tolist():
                 counts[c, : 1 << 15] += np.bincount(codes[:, c], minlength=1 << 15)
