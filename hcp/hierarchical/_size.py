@@ -394,19 +394,24 @@ class _SizeCounts:
             return tally
         m = self.classes.shape[0]
         tally[:m] = count_at_least(probabilities, self.classes, self.floors)
-        background = np.flatnonzero(self.model.background_[labels])
+        is_background = self.model.background_[labels]
         screen = self.screens.get(probabilities.dtype, False)
         if screen is False:
             screen = self.screens[probabilities.dtype] = self.model._gate_screen(np.float16)
         if screen is not None and screen[2] is not None and isinstance(probabilities,
                                                                         PlaneRows):
             planes, index = probabilities.planes, probabilities.index
-            column = np.take(planes[screen[0][0]], index[background])
+            column = np.take(planes[screen[0][0]], index)  # every kept voxel: no index gather
             bound = np.float16(screen[2]).view(np.int16)
-            background = background[column.view(np.int16) < bound]
+            unsure = column.view(np.int16) < bound
+            unsure &= is_background
+            background = np.flatnonzero(unsure)
         elif screen is not None:
+            background = np.flatnonzero(is_background)
             background = background[_unsure_rows(take_rows(probabilities, background),
                                                  *screen)]
+        else:  # no screen: every background row is a candidate
+            background = np.flatnonzero(is_background)
         candidates = take_rows(probabilities, background)
         # the flagged rows class by class: one column of codes at a time (the gathered rows
         # of class planes are F-ordered: each column is contiguous)
