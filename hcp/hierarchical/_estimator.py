@@ -20,6 +20,7 @@ from hcp._hierarchical_groups import (
     grouped_stages,
 )
 from hcp._sets import FloorComparison, RowFill, lac_floors
+from hcp._validation import BLOCK_ROWS
 from hcp.hierarchical._gate import GateMixin
 from hcp.hierarchical._params import ParamsMixin
 from hcp.hierarchical._scan_gate import ScanGateMixin
@@ -230,6 +231,8 @@ class HierarchicalConformalClassifier(ParamsMixin, SavedStateMixin, GateMixin, S
     _optional_fitted_attributes = ("node_gate_thresholds_", *GROUP_ATTRIBUTES,
                                    *GROUP_EXTRA_ATTRIBUTES)
     _supports_groups = True
+    #: The gate's screen, estimate and exact rescoring per block: twice the usual rows.
+    _predict_block_rows = 2 * BLOCK_ROWS
     node_gate_thresholds_: np.ndarray | None
     #: The group models of a fit with groups (rebuilt from group_fitted_ after loading).
     _group_models: list | None = None
@@ -280,22 +283,28 @@ class HierarchicalConformalClassifier(ParamsMixin, SavedStateMixin, GateMixin, S
 
     def _stages(self, n_classes: int):
         # Stage 2 reads stage 1's thresholds, so it is built only when stage 1 is done.
+        geometric = None
         if self._scan_gated():
             self._install_scan_gates()
         else:
-            yield _GeometricStage(self)
+            # The direct rule's size check can be counted in the semantic pass once every
+            # class's CCCP threshold is known from the first one (float16 passes).
+            geometric = _GeometricStage(self, cccp_codes=(
+                self.rule == "direct" and self.unattainable == "cccp"
+                and not self.gated_nodes_.size))
+            yield geometric
         if self.gated_nodes_.size:
             yield _NodeGateStage(self)
         else:
             self.node_gate_thresholds_ = None
-        semantic = _SemanticStage(self)
+        semantic = _SemanticStage(self, None if geometric is None else geometric.cccp_thresholds)
         yield semantic
         size = None
         if semantic.size_candidates.size:
             size = _SizeStage(self, semantic)
             yield size
         # One warning, once every stage is done (the generator runs on to its end).
-        entries = size.entries if size is not None else {}
+        entries = size.entries if size is not None else semantic.size_entries
         if semantic.unreached.size or entries:
             _warn_fallback(self, semantic.unreached, entries)
 
@@ -424,6 +433,20 @@ class HierarchicalConformalClassifier(ParamsMixin, SavedStateMixin, GateMixin, S
         fallback = self.fallback_classes_
         fallback_floors = lac_floors(self.fallback_thresholds_[fallback], dtype)[None, :]
 
+        def build_two_level(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+            # Every row compared once with the thresholds inside the gate (the background's
+            # never pass, a fallback class's is its CCCP threshold, applied everywhere), then
+            # the rows the gate does not flag keep the background and the fallback classes.
+            occupied = occupied_of(block)
+            sets = compare(block, np.empty(block.shape, dtype=bool) if out is None else out)
+            # the flag repeated along each row: a flat AND (a broadcast one is slow on short rows)
+            flags = np.repeat(occupied, block.shape[1]).reshape(block.shape)
+            if fallback.size:
+                flags |= ungated[None, :]
+            np.logical_and(sets, flags, out=sets)
+            sets[:, background] = ~occupied[:, None]
+            return sets
+
         def build(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
             occupied = occupied_of(block)
             sets = fill_background(np.empty(block.shape, dtype=bool) if out is None else out)
@@ -442,7 +465,18 @@ class HierarchicalConformalClassifier(ParamsMixin, SavedStateMixin, GateMixin, S
         gated_tree = bool(self.gated_nodes_.size)
         ungated = np.zeros(self.n_classes_, dtype=bool)
         ungated[fallback] = True
-        return build
+        background = np.flatnonzero(self.background_)
+        if gated_tree:
+            return build
+
+        def build_by_layout(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+            # a strided block (a volume's transposed planes) is compared row by row only where
+            # the gate flags: the whole-block comparison pays for the strides on every row
+            if block.flags.c_contiguous:
+                return build_two_level(block, out)
+            return build(block, out)
+
+        return build_by_layout
 
     def _device_sets(self, dtype: np.dtype, xp: Any, device: Any):
         """The sets of device rows in one comparison each side of the gate."""
