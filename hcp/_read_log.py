@@ -16,12 +16,18 @@ import numpy as np
 __all__ = ["ReadLog", "fingerprint"]
 
 
-def fingerprint(*arrays: Any) -> tuple:
+def fingerprint(*arrays: Any, portable: bool = False) -> tuple:
     """A cheap fingerprint of arrays: shape, dtype and a checksum of the bytes of each.
 
     A memory map of a file (``np.load(path, mmap_mode="r")``, as
     :func:`hcp.occ.datasets.read_probabilities` returns for a ``.npy``) is fingerprinted by
-    the file's path, size, modification time and inode instead, which costs no read.
+    the file's path, size, modification time and inode instead, which costs no read. With
+    ``portable`` (a fingerprint compared with one taken in another process, maybe on another
+    machine mounting the same files: :func:`hcp.occ.distributed.fit_dask`'s workers), the
+    path and inode, which differ between machines and mounts, give way to the file's status
+    change time (``st_ctime_ns``, set by the kernel on every write, rename or ``touch``, and
+    the same wherever the file is mounted) and the view's place in the mapping: still no
+    read.
     Otherwise the checksum is CRC-32 of the bytes for arrays up to 4 MiB (labels, masks); a
     larger array is cut into 512-byte blocks whose 64-bit words are summed (wrap-around), and
     the CRC-32 of those block sums is taken: one vectorized pass at memory speed (about 8 ms
@@ -40,20 +46,25 @@ def fingerprint(*arrays: Any) -> tuple:
     >>> fingerprint(a) == fingerprint(b)
     False
     """
-    return tuple(None if array is None else _array_fingerprint(array) for array in arrays)
+    return tuple(None if array is None else _array_fingerprint(array, portable)
+                 for array in arrays)
 
 
 _CRC_BYTES = 4 << 20  # up to this size the CRC of every byte; above, of 512-byte block sums
 _BLOCK_WORDS = 64
 
 
-def _array_fingerprint(array: Any) -> tuple:
+def _array_fingerprint(array: Any, portable: bool = False) -> tuple:
     import zlib
 
     if not isinstance(array, np.ndarray) and hasattr(array, "__dlpack__"):
         return (tuple(array.shape), str(array.dtype))
     values = np.asarray(array)
     filename = array.filename if isinstance(array, np.memmap) else None
+    if filename and portable:
+        info = os.stat(filename)
+        return (values.shape, values.dtype.str, values.strides, "mapped", array.offset,
+                _offset_in_mapping(values), info.st_size, info.st_mtime_ns, info.st_ctime_ns)
     if filename:
         # a memory-mapped file: its identity, size and modification time, without reading it
         info = os.stat(filename)
@@ -68,6 +79,19 @@ def _array_fingerprint(array: Any) -> tuple:
     blocks = raw[:whole].view(np.uint64).reshape(-1, _BLOCK_WORDS).sum(axis=1,
                                                                        dtype=np.uint64)
     return values.shape, values.dtype.str, zlib.crc32(blocks.data), zlib.crc32(raw[whole:].data)
+
+
+def _offset_in_mapping(values: np.ndarray) -> int | None:
+    """Bytes from the start of a memory map's mapping to a view's first element (``None``
+    when the array does not end in a mapping)."""
+    import mmap
+
+    root = values
+    while isinstance(root.base, np.ndarray):
+        root = root.base
+    if not isinstance(root.base, mmap.mmap):
+        return None
+    return int(values.__array_interface__["data"][0] - root.__array_interface__["data"][0])
 
 
 class ReadLog:

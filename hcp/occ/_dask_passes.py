@@ -1,17 +1,21 @@
 """The passes of :func:`hcp.occ.distributed.fit_dask` as Dask computations.
 
 A pass applies one :class:`hcp.selection.PassTask` to every block of the data where it lives
-and sums the partial results in a tree of Dask tasks; only the partials travel. Two kinds of
-block: a few consecutive scans (:class:`ScanPasses`: the worker loads them and runs
+and merges the partial results; only the partials travel. Two kinds of block: a few
+consecutive scans (:class:`ScanPasses`: the worker loads them and runs
 :func:`hcp.occ.stream.run_scan_pass`, the pass :func:`hcp.occ.fit_stream` runs in one process)
-or a row block of a Dask array (:class:`RowPasses`). Also the choice of scheduler and the
-check that the workers run this hcp.
+or a row block of a Dask array (:class:`RowPasses`). On a ``distributed`` cluster the driver
+merges the partials as their tasks finish, while the other tasks still run (a tree of merge
+tasks on the workers first when there are more than :data:`DRIVER_PARTIALS`); Dask's local
+schedulers merge them in a tree of tasks. Also the choice of scheduler and the check that the
+workers run this hcp.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import pickle
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -25,22 +29,41 @@ from hcp.occ.stream import LazyScans, run_scan_pass
 from hcp.selection import PassTask, merge_partials
 from hcp.streaming import ReadLog
 
-__all__ = ["FAN_IN", "TASKS_PER_THREAD", "RowPasses", "ScanPasses", "block_rows",
-           "check_workers", "row_blocks", "scans_per_task", "scheduler", "tree_sum"]
+__all__ = ["DRIVER_PARTIALS", "FAN_IN", "INLINE_BYTES", "TASKS_PER_THREAD", "RowPasses",
+           "ScanPasses", "block_rows", "check_workers", "row_blocks", "scans_per_task",
+           "scheduler", "tree_sum"]
 
 #: Partials merged per reduction task (a tree of this fan-in over the blocks).
 FAN_IN = 8
+
+#: On a distributed cluster, at most this many partials of a pass reach the driver, which
+#: merges each as its task finishes; more are first merged on the workers (a tree of
+#: :data:`FAN_IN`), so the driver's traffic stays bounded on a large cluster.
+DRIVER_PARTIALS = 2 * FAN_IN
+
+#: A pass's stage (and the scans' loader) travel inside each of its tasks when they pickle
+#: to at most this many bytes: no task to compute them first and no transfer of its result
+#: to the other workers before their first scan. A larger one is one task per pass.
+INLINE_BYTES = 64 << 10
 
 _HISTOGRAMS = ("histogram", "codes")
 
 
 def _sparse(partial: dict) -> dict:
-    """Ship a histogram as its non-zero bins: a dense one is n_groups x 65536 x 8 bytes."""
+    """Ship a histogram as its non-zero bins: a dense one is n_groups x 65536 x 8 bytes.
+
+    Bins and counts travel as 32-bit integers where they fit (a block's counts always do
+    unless it holds 2^32 rows): half the bytes to send and to merge."""
     for key in _HISTOGRAMS:
         dense = partial.get(key)
         if dense is not None:
-            bins = np.flatnonzero(dense)
-            partial[key] = (dense.size, bins, dense[bins])
+            bins = np.flatnonzero(dense != 0)  # a boolean mask: 3x faster than on int64
+            counts = dense[bins]
+            if bins.size and dense.size <= np.iinfo(np.int32).max:
+                bins = bins.astype(np.int32)
+            if counts.size and counts.max() <= np.iinfo(np.int32).max:
+                counts = counts.astype(np.int32)
+            partial[key] = (dense.size, bins, counts)
     return partial
 
 
@@ -53,23 +76,37 @@ def _dense(histogram: tuple) -> np.ndarray:
 
 def _merge_many(partials: list[dict]) -> dict:
     """Sum the partials of several blocks (runs on a worker)."""
-    # Inputs are left untouched: a scheduler may hold them for a retry.
-    rest = [{key: value for key, value in p.items() if key not in _HISTOGRAMS}
-            for p in partials]
-    merged = rest[0]
-    for partial in rest[1:]:
-        merged = merge_partials(merged, partial)
-    for key in _HISTOGRAMS:
-        shipped = [p[key] for p in partials if p.get(key) is not None]
-        if key not in partials[0]:
-            continue
-        merged[key] = None
-        if shipped:
-            dense = _dense(shipped[0])
-            for _, bins, counts in shipped[1:]:
-                dense[bins] += counts
-            merged[key] = dense
+    merged: dict | None = None
+    for partial in partials:
+        merged = _add_partial(merged, partial)
+    assert merged is not None  # a merge task has at least one input
     return _sparse(merged)
+
+
+def _add_partial(merged: dict | None, partial: dict) -> dict:
+    """``merged`` plus one shipped partial (histograms sparse), histograms dense; ``None``
+    starts a sum. The partial is left untouched: a scheduler may hold it for a retry, and an
+    in-process worker shares it with the caller."""
+    rest = {key: value for key, value in partial.items() if key not in _HISTOGRAMS}
+    if merged is None:
+        merged = {key: value.copy() if isinstance(value, np.ndarray) else value
+                  for key, value in rest.items()}
+        for key in _HISTOGRAMS:
+            if key in partial:
+                merged[key] = None if partial[key] is None else _dense(partial[key])
+        return merged
+    histograms = {key: merged.pop(key) for key in _HISTOGRAMS if key in merged}
+    merged = merge_partials(merged, rest, in_place=True)
+    for key, dense in histograms.items():
+        shipped = partial[key]
+        if shipped is not None:
+            if dense is None:
+                dense = _dense(shipped)
+            else:
+                _, bins, counts = shipped
+                dense[bins] += counts  # bins are distinct within a partial
+        merged[key] = dense
+    return merged
 
 
 def tree_sum(level: list, combine: Callable[[list], Any], compute: dict) -> Any:
@@ -83,13 +120,61 @@ def tree_sum(level: list, combine: Callable[[list], Any], compute: dict) -> Any:
 
 
 def _run_pass(level: list, bar: Any, compute: dict) -> dict:
-    result = tree_sum(level, _merge_many, compute)
-    for key in _HISTOGRAMS:
-        if result.get(key) is not None:
-            result[key] = _dense(result[key])
+    """Compute a pass's per-block Delayed partials and merge them (histograms dense)."""
+    client = _distributed_client(compute)
+    if client is None:
+        result = _add_partial(None, tree_sum(level, _merge_many, compute))
+    else:
+        result = _merge_as_completed(client, level)
     if bar is not None:
         bar.update(1)
     return result
+
+
+def _merge_as_completed(client: Any, level: list) -> dict:
+    """Merge the partials on the driver as their tasks finish (the merging overlaps the
+    workers' remaining tasks, and no merge task waits for the last partial), after a tree of
+    merge tasks on the workers down to :data:`DRIVER_PARTIALS`. The sums are exact integers
+    and concatenated candidates, so the order of arrival changes nothing."""
+    from distributed import as_completed
+
+    merge = dask.delayed(_merge_many, pure=True)
+    while len(level) > DRIVER_PARTIALS:
+        level = [merge(level[i:i + FAN_IN]) for i in range(0, len(level), FAN_IN)]
+    futures = client.compute(level)
+    merged: dict | None = None
+    try:
+        for _, partial in as_completed(futures, loop=client.loop, with_results=True):
+            merged = _add_partial(merged, partial)
+    except BaseException:
+        client.cancel(futures)
+        raise
+    assert merged is not None  # a pass has at least one block
+    return merged
+
+
+def _distributed_client(compute: dict) -> Any:
+    """The ``distributed.Client`` that ``dask.compute(**compute)`` would run on, or ``None``
+    for Dask's local schedulers (threads, processes, synchronous)."""
+    target = compute.get("scheduler")
+    if target is None:
+        get = dask.base.get_scheduler()
+        target = getattr(get, "__self__", None)
+    try:
+        from distributed import Client
+    except ImportError:  # pragma: no cover - distributed comes with the dask extra
+        return None
+    return target if isinstance(target, Client) else None
+
+
+def _shipped(value: Any) -> Any:
+    """``value`` as an argument of every task of a pass: itself when it pickles small
+    (:data:`INLINE_BYTES`), else one Delayed that a pass computes once."""
+    try:
+        size = len(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
+    except Exception:  # e.g. a lambda inside: cloudpickle's business, as one task
+        size = INLINE_BYTES + 1
+    return value if size <= INLINE_BYTES else dask.delayed(value, pure=False)
 
 
 # -- scans: each worker loads its scans and runs fit_stream's pass on them ------------------
@@ -160,11 +245,11 @@ class ScanPasses:
         self.ranges = [(start, min(start + step, n_scans)) for start in range(0, n_scans, step)]
 
     def __call__(self, task: PassTask) -> dict:
-        # One copy of the stage and of the loader per pass, not per task.
-        shipped_task = dask.delayed(task, pure=False)
-        shipped_scans = dask.delayed(self.scans, pure=False)
+        # The stage and the loader inside each task when small; the groups grid (a voxel
+        # grid of int64) and anything large once per pass.
+        shipped_task, shipped_scans = _shipped(task), _shipped(self.scans)
         shipped_groups = None if self.groups is None else dask.delayed(self.groups, pure=False)
-        partial = dask.delayed(_scan_partial, pure=True)
+        partial = dask.delayed(_scan_partial, pure=False)
         level = [partial(shipped_task, shipped_scans, start, stop, shipped_groups)
                  for start, stop in self.ranges]
         result = _run_pass(level, self.bar, self.compute)
@@ -239,8 +324,8 @@ class RowPasses:
         self.compute, self.bar = compute, bar
 
     def __call__(self, task: PassTask) -> dict:
-        shipped = dask.delayed(task, pure=False)  # one copy of the stage per pass, not per block
-        run_block = dask.delayed(_run_block, pure=True)
+        shipped = _shipped(task)  # inside each task when small, else once per pass
+        run_block = dask.delayed(_run_block, pure=False)
         level = [
             run_block(shipped, p, y, None if self.valid_blocks is None else self.valid_blocks[i],
                       i, *self.bounds[i])
@@ -280,16 +365,39 @@ def _active_client() -> Any:
         return None
 
 
+#: Workers found to run this hcp, by (address, scratch directory): a worker process keeps
+#: both for its life, and one restarted at the same address gets a new directory.
+_CHECKED_WORKERS: set = set()
+_CHECKED_LOCK = threading.Lock()
+
+
 def check_workers(client: Any) -> None:
     """Fail fast when the workers lack this hcp (their tasks would not deserialize, or would
-    compute with other code)."""
+    compute with other code). Each worker process is asked once (later calls ask only the
+    workers not seen before: one look-up on the scheduler instead of a call to every
+    worker)."""
     import importlib.metadata
 
     if not hasattr(client, "run"):
         return
+    unseen, names = None, None
+    if hasattr(client, "scheduler_info"):
+        workers = client.scheduler_info().get("workers", {})
+        names = {address: (address, info.get("local_directory"))
+                 for address, info in workers.items()}
+        if names and all(name[1] for name in names.values()):
+            with _CHECKED_LOCK:
+                unseen = [address for address, name in names.items()
+                          if name not in _CHECKED_WORKERS]
+            if not unseen:
+                return
+        else:
+            names = None
     # The distribution's name, not the module's: "hcp" on PyPI is an unrelated project.
     try:
-        versions = client.run(importlib.metadata.version, "hcp-conformal")
+        versions = (client.run(importlib.metadata.version, "hcp-conformal") if unseen is None
+                    else client.run(importlib.metadata.version, "hcp-conformal",
+                                    workers=unseen))
     except importlib.metadata.PackageNotFoundError:
         raise RuntimeError(
             "client: hcp is not installed on the Dask workers; install the same hcp-conformal "
@@ -300,3 +408,6 @@ def check_workers(client: Any) -> None:
     if other:
         raise RuntimeError(f"client: the Dask workers run other hcp versions than this "
                            f"process ({here}): {other}")
+    if names is not None:
+        with _CHECKED_LOCK:
+            _CHECKED_WORKERS.update(names[address] for address in versions if address in names)

@@ -138,11 +138,9 @@ class _ScanRows:
             if labels is None:
                 raise ValueError(f"scans: item {index} has no labels; calibration needs them")
             name = self._name(index)
-            # Fingerprints that travel to another process are taken of the bytes: a memory
-            # map's file identity (path, inode) depends on the machine that reads it.
-            print_ = fingerprint(*(np.asarray(array) if self.prints is not None
-                                   and isinstance(array, np.memmap) else array
-                                   for array in (probs, labels, valid)))
+            # Fingerprints that travel to another process leave out what depends on the
+            # machine that reads the file (a memory map's path and inode).
+            print_ = fingerprint(probs, labels, valid, portable=self.prints is not None)
             self.log.check(index - self.start, name, print_)
             if self.prints is not None:
                 self.prints.append((index, print_))
