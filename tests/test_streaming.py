@@ -1,3 +1,4 @@
+import time
 import warnings
 
 import numpy as np
@@ -325,3 +326,42 @@ def test_label_restrictable_chunks_serve_the_unchecked_passes_of_a_stage_that_re
     streamed = fit_streaming(make(), chunks, max_candidates=50)
     assert streamed.to_json() == make().fit(P, y).to_json()
     assert Restrictable.masks and all(mask.shape == (4,) for mask in Restrictable.masks)
+
+
+def test_portable_fingerprint_of_a_memory_map_is_the_file_not_its_path(tmp_path):
+    # What fit_dask's workers send: another process, maybe on another machine, compares it,
+    # so a memory map's path and inode are left out and its bytes are not read.
+    import os
+
+    from hcp.streaming import fingerprint
+
+    volume = np.random.default_rng(5).random((3, 8, 8, 4)).astype(np.float16)
+    path, other_name = tmp_path / "scan.npy", tmp_path / "same_file.npy"
+    np.save(path, volume)
+    os.link(path, other_name)  # the same file under another path (as another mount shows it)
+    mapped = np.load(path, mmap_mode="r")
+    elsewhere = np.load(other_name, mmap_mode="r")
+    assert fingerprint(mapped, portable=True) == fingerprint(elsewhere, portable=True)
+    assert fingerprint(mapped) != fingerprint(elsewhere)  # one process: path and inode count
+    assert fingerprint(mapped, portable=True) != fingerprint(np.asarray(mapped), portable=True)
+    # views of one mapping at other places (same shape and strides) differ
+    assert fingerprint(mapped[1:], portable=True) != fingerprint(mapped[:-1], portable=True)
+    assert fingerprint(mapped[::-1], portable=True) != fingerprint(mapped, portable=True)
+    # rewritten in place, same size, its modification time put back: the status-change time
+    # (set by the kernel on every write and touch) tells it
+    before = fingerprint(mapped, portable=True)
+    info = os.stat(path)
+    with open(path, "r+b") as file:
+        file.seek(-2, os.SEEK_END)
+        file.write(b"\x00\x7e")  # a NaN in the last voxel
+    for _ in range(1000):  # until the kernel's coarse clock has ticked
+        os.utime(path, ns=(info.st_atime_ns, info.st_mtime_ns))
+        if os.stat(path).st_ctime_ns != info.st_ctime_ns:
+            break
+        time.sleep(0.001)
+    rewritten = np.load(path, mmap_mode="r")
+    assert os.stat(path).st_mtime_ns == info.st_mtime_ns
+    assert fingerprint(rewritten, portable=True) != before
+    # arrays that are not memory maps: the bytes, as without portable
+    labels = np.arange(40, dtype=np.uint8)
+    assert fingerprint(labels, None, portable=True) == fingerprint(labels, None)

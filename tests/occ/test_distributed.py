@@ -537,3 +537,171 @@ def test_scans_that_change_between_passes_are_refused():
         model = fit_dask(SplitConformalClassifier(alpha=0.1), arrays)
     assert fitted_json(model) == fitted_json(fit_stream(SplitConformalClassifier(alpha=0.1),
                                                         scans))
+
+
+# -- the data flow of a pass: what runs where, and what travels --------------------------------
+def _task_names(stream) -> list[str]:
+    return [task["key"][0] if isinstance(task["key"], tuple) else task["key"]
+            for task in stream.data]
+
+
+@pytest.mark.filterwarnings("ignore:class .* is unattainable:UserWarning")
+def test_partials_are_merged_on_the_driver_unless_there_are_many(client, monkeypatch):
+    from hcp.occ import _dask_passes
+
+    scans = six_class_scans(7, seed=50, dtype=np.float16)
+    arrays = scan_arrays(range(7), scans.__getitem__)
+    monkeypatch.setattr(_dask_passes, "TASKS_PER_THREAD", 100)  # one scan a task: 7 tasks
+    with distributed.get_task_stream(client=client) as stream:
+        ours = with_deadline(fit_dask, MODELS["cccp"](), arrays, client=client)
+    names = _task_names(stream)
+    # one pass, each task reads one scan and ships its partial to the driver; the stage and
+    # the loader travel inside the tasks
+    assert len(names) == 7 and all(name.startswith("_scan_partial") for name in names)
+    assert fitted_json(ours) == fitted_json(fit_stream(MODELS["cccp"](), scans))
+    # more partials than the driver takes: a tree of merge tasks (fan-in 3) on the workers
+    # first, 7 -> 3 -> 1 partials, for every kind of pass
+    monkeypatch.setattr(_dask_passes, "DRIVER_PARTIALS", 2)
+    monkeypatch.setattr(_dask_passes, "FAN_IN", 3)
+    for name, dtype, max_candidates in (("hcp-kl", np.float16, 4_000_000),
+                                        ("scp", np.float32, 1)):  # candidates, digit passes
+        scans = six_class_scans(7, seed=51, dtype=dtype, ignored=0.2)
+        arrays = scan_arrays(range(7), scans.__getitem__)
+        with distributed.get_task_stream(client=client) as stream:
+            ours = with_deadline(fit_dask, MODELS[name](), arrays, client=client,
+                                 max_candidates=max_candidates)
+        names = _task_names(stream)
+        n_passes = sum(name.startswith("_scan_partial") for name in names) // 7
+        assert sum(name.startswith("_merge_many") for name in names) == 4 * n_passes
+        assert fitted_json(ours) == fitted_json(fit_stream(MODELS[name](), scans))
+    # row blocks: the same (9 blocks -> 3 -> 1)
+    p = np.concatenate([probs.reshape(6, -1).T for probs, _ in scans])
+    y = np.concatenate([labels.ravel() for _, labels in scans])
+    rows = with_deadline(fit_dask, MODELS["scp"](), da.from_array(p, chunks=(100, 6)),
+                         da.from_array(y, chunks=100), da.from_array(y != 255, chunks=100),
+                         client=client, max_candidates=1)
+    assert fitted_json(rows) == fitted_json(MODELS["scp"]().fit(p[y != 255], y[y != 255]))
+
+
+@pytest.mark.filterwarnings("ignore:class .* is unattainable:UserWarning")
+def test_a_large_stage_travels_once_per_pass(client, monkeypatch):
+    from hcp.occ import _dask_passes
+
+    scans = six_class_scans(4, seed=52, dtype=np.float16)
+    arrays = scan_arrays(range(4), scans.__getitem__)
+    monkeypatch.setattr(_dask_passes, "INLINE_BYTES", 0)  # every stage and loader is large
+    with distributed.get_task_stream(client=client) as stream:
+        ours = with_deadline(fit_dask, MODELS["hcp-kl"](), arrays, client=client)
+    names = _task_names(stream)
+    n_passes = sum(name.startswith("_scan_partial") for name in names) // 4
+    assert n_passes == 2  # float16 HCP: the geometric level, then the semantic level
+    # one task per pass for the stage and one for the scans' loader, each computed once
+    assert sum(name.startswith("PassTask") for name in names) == n_passes
+    assert sum(name.startswith("ScanSource") for name in names) == n_passes
+    assert fitted_json(ours) == fitted_json(fit_stream(MODELS["hcp-kl"](), scans))
+
+
+def test_shipped_partials_round_trip_exactly_and_stay_untouched():
+    from hcp.occ._dask_passes import _add_partial, _merge_many, _sparse
+
+    rng = np.random.default_rng(53)
+    dense = [rng.integers(0, 3, 4 * 65536) * (rng.random(4 * 65536) < 0.01) for _ in range(5)]
+    dense[3][7] = 1 << 40  # a count beyond int32 keeps int64
+    partials = [_sparse({"rows": int(h.sum()), "counts": h.reshape(4, -1).sum(axis=1),
+                         "codes": h.copy(), "histogram": None, "scan_prints": [(i, (i,))]})
+                for i, h in enumerate(dense)]
+    assert partials[0]["codes"][1].dtype == np.int32 and partials[0]["codes"][2].dtype == np.int32
+    assert partials[3]["codes"][2].dtype == np.int64
+    kept = [{key: (value[1].copy(), value[2].copy()) if key == "codes" else
+             (value.copy() if isinstance(value, np.ndarray) else value)
+             for key, value in p.items()} for p in partials]
+    merged = None
+    for partial in partials[::-1]:  # any order
+        merged = _add_partial(merged, partial)
+    total = np.sum(dense, axis=0)
+    np.testing.assert_array_equal(merged["codes"], total)
+    assert merged["codes"].dtype == np.int64 and merged["histogram"] is None
+    np.testing.assert_array_equal(merged["counts"], total.reshape(4, -1).sum(axis=1))
+    assert merged["rows"] == int(total.sum())
+    assert sorted(merged["scan_prints"]) == [(i, (i,)) for i in range(5)]
+    tree = _add_partial(None, _merge_many([_merge_many(partials[:2]), _merge_many(partials[2:])]))
+    np.testing.assert_array_equal(tree["codes"], total)
+    for partial, before in zip(partials, kept, strict=True):  # inputs untouched
+        np.testing.assert_array_equal(partial["codes"][1], before["codes"][0])
+        np.testing.assert_array_equal(partial["codes"][2], before["codes"][1])
+        np.testing.assert_array_equal(partial["counts"], before["counts"])
+
+
+class _FakeCluster:
+    """Stands in for a distributed.Client: the scheduler's list of workers (each with its
+    scratch directory) and the workers' answers to ``run``."""
+
+    def __init__(self, workers: dict, versions: dict):
+        self.workers, self.versions, self.asked = workers, versions, []
+
+    def scheduler_info(self):
+        return {"workers": {address: {"local_directory": directory, "nthreads": 1}
+                            for address, directory in self.workers.items()}}
+
+    def run(self, function, *args, workers=None):
+        asked = sorted(self.workers if workers is None else workers)
+        self.asked.append(asked)
+        return {address: self.versions.get(address, function(*args)) for address in asked}
+
+
+def test_each_worker_process_is_checked_once(monkeypatch):
+    from hcp.occ import _dask_passes
+
+    monkeypatch.setattr(_dask_passes, "_CHECKED_WORKERS", set())
+    cluster = _FakeCluster({"tcp://a:1": "/scratch/worker-a", "tcp://b:1": "/scratch/worker-b"},
+                           {})
+    _dask_passes.check_workers(cluster)
+    _dask_passes.check_workers(cluster)  # the same processes: nothing asked
+    assert cluster.asked == [["tcp://a:1", "tcp://b:1"]]
+    cluster.workers["tcp://c:1"] = "/scratch/worker-c"  # a worker joins: only it is asked
+    cluster.workers["tcp://a:1"] = "/scratch/worker-a2"  # restarted at the same address
+    _dask_passes.check_workers(cluster)
+    assert cluster.asked[1:] == [["tcp://a:1", "tcp://c:1"]]
+    cluster.workers["tcp://d:1"] = "/scratch/worker-d"
+    cluster.versions["tcp://d:1"] = "0.0.0rc9"
+    for _ in range(2):  # refused, and asked again next time (a refusal is not remembered)
+        with pytest.raises(RuntimeError, match=r"other hcp versions .*tcp://d:1.*0\.0\.0rc9"):
+            _dask_passes.check_workers(cluster)
+    assert cluster.asked[2:] == [["tcp://d:1"], ["tcp://d:1"]]
+
+
+def test_a_memory_mapped_scan_rewritten_between_passes_is_refused(client, tmp_path,
+                                                                   monkeypatch):
+    # The workers fingerprint a memory-mapped scan by its file's size and times, not its
+    # bytes (another worker, maybe on another machine, reads the next pass).
+    import os
+
+    from hcp.occ import _dask_passes
+    from hcp.occ.datasets import write_probabilities
+
+    scans = six_class_scans(3, seed=54, dtype=np.float32)  # SCP on float32: two passes
+    for folder in ("probs", "labels"):
+        (tmp_path / folder).mkdir()
+    for index, (probs, labels) in enumerate(scans):
+        np.save(tmp_path / "probs" / f"{index:06d}.npy", probs)
+        np.save(tmp_path / "labels" / f"{index:06d}.npy", labels.astype(np.uint8))
+        os.utime(tmp_path / "probs" / f"{index:06d}.npy", ns=(10**18, 10**18))  # written long ago
+    arrays = folder_arrays(tmp_path / "probs", tmp_path / "labels")
+    unchanged = with_deadline(fit_dask, SplitConformalClassifier(alpha=0.1), arrays,
+                              client=client)
+    assert fitted_json(unchanged) == fitted_json(fit_stream(SplitConformalClassifier(alpha=0.1),
+                                                            scans))
+    first_pass = _dask_passes.ScanPasses.__call__
+    passes = []
+
+    def rewrite_after_the_first_pass(self, task):
+        result = first_pass(self, task)
+        passes.append(task.kind)
+        if len(passes) == 1:
+            write_probabilities(tmp_path / "probs" / "000001.npy", scans[1][0][::-1].copy())
+        return result
+
+    monkeypatch.setattr(_dask_passes.ScanPasses, "__call__", rewrite_after_the_first_pass)
+    with pytest.raises(ValueError, match=r"^scan 1: changed between passes of the calibration"):
+        with_deadline(fit_dask, SplitConformalClassifier(alpha=0.1), arrays, client=client)
+    assert len(passes) == 1
