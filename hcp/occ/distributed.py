@@ -5,7 +5,9 @@ selection of :mod:`hcp.streaming`, but each pass is a Dask computation: every bl
 data is validated and scored where it lives and returns a small mergeable partial result —
 row and group counts plus a sparse histogram (of float16 score codes, or of 16-bit key
 digits), HCP's rare-class scores, or, on a last pass, the few candidate scores left — and the
-partials are summed in a tree. Nothing but those partials travels, and since a selected
+driver sums the partials as their tasks finish (on a ``distributed`` cluster; past 16 of them
+a tree of merge tasks on the workers sums them first; Dask's local schedulers sum them in a
+tree). Nothing but those partials travels, and since a selected
 threshold is the exact k-th smallest score, the fitted thresholds equal ``fit`` on the
 concatenated rows bit for bit, whatever the blocks.
 
@@ -185,7 +187,7 @@ def fit_dask(estimator: Any, probs: Any, labels: Any = None, valid: Any = None, 
 
     Each pass of the exact selection is one Dask computation over the blocks of the data:
     workers validate and score their blocks and return mergeable partials (counts, sparse
-    histograms, HCP's rare-class scores), summed in a tree. The passes are those of
+    histograms, HCP's rare-class scores), summed as they arrive. The passes are those of
     :func:`hcp.streaming.fit_streaming`: float16 data is read once for SCP and CCCP (LAC
     score) and twice for HCP, float32 twice and three times. Given scans
     (:func:`scan_arrays`, :func:`folder_arrays`), a worker loads each of its scans and runs
