@@ -135,7 +135,7 @@ class TrainConfig:
     depth_base_channels : int
         Width of the PSS depth encoder's first stage (ResNet-18's is 64).
     queries : str
-        How voxels query the image features (:data:`QUERY_MODES`): ``"dense"`` (every voxel
+        How voxels query the image features (``QUERY_MODES``): ``"dense"`` (every voxel
         in view) or ``"depth"`` (only voxels within ``proposal_radius`` of the voxelized
         depth, VoxFormer's query proposals; the others get a learned mask token).
     proposal_radius : int
