@@ -163,3 +163,89 @@ def test_in_memory_fit_equals_chunked_streaming_on_size_fallbacks():
         lambda: fit_streaming(HierarchicalConformalClassifier(**FALLBACK), chunks))
     assert memory.to_json() == streamed.to_json()
     assert memory_messages == stream_messages
+
+
+# -- edges the counts must hold to (each found by a planted bug the tests above let through) ----
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64])
+def test_count_at_least_counts_every_row_of_every_block(dtype, monkeypatch):
+    # 1000 C-ordered rows in blocks of 64 (the last one short): no row of a block left out.
+    monkeypatch.setattr(hcp.hierarchical._size, "_COUNT_BLOCK_ROWS", 64)
+    p, _ = make_rows(1000, 7, seed=5, dtype=dtype)
+    columns = np.array([0, 3, 6])
+    floors = np.array([0.0, 0.1, 0.2]).astype(dtype)
+    floors[0] = np.finfo(dtype).smallest_subnormal  # every row but the zeros
+    want = [int(np.sum(p[:, c].astype(np.float64) >= float(f)))
+            for c, f in zip(columns, floors, strict=True)]
+    assert count_at_least(p, columns, floors).tolist() == want
+
+
+def _negative_zeros(p, seed):
+    """``p`` with about a third of its values below 0.03 written as -0.0 (a valid probability,
+    read as +0.0), their mass moved onto each row's largest entry."""
+    rng = np.random.default_rng(seed)
+    small = (p < 0.03) & (rng.random(p.shape) < 0.35)
+    moved = np.where(small, p.astype(np.float64), 0.0).sum(axis=1)
+    top = p.argmax(axis=1)
+    out = p.astype(np.float64)
+    out[np.arange(p.shape[0]), top] += moved
+    out = out.astype(p.dtype)
+    out[small & (np.arange(p.shape[1]) != top[:, None])] = -0.0
+    return out
+
+
+def test_size_check_reads_negative_zeros_as_zeros_in_memory_and_streamed():
+    # float16 rows: -0.0 has the sign bit set, so its bit pattern is above every positive
+    # floor's unless the sign is dropped. In memory the gated entries are counted on the
+    # flagged rows; chunked streaming counts codes in the semantic pass: both as +0.0.
+    for seed in (40, 41):
+        p, y = make_rows(3000, 6, seed=seed, rare=[4, 5], empty_share=0.5, dtype=np.float16)
+        p = _negative_zeros(p, seed)
+        assert np.signbit(p[:, 1:][p[:, 1:] == 0]).sum() > 500
+        memory, messages = fit_quietly(
+            lambda p=p, y=y: HierarchicalConformalClassifier(**FALLBACK).fit(p, y))
+        slow = slow_size_check(memory, p, y)
+        assert slow
+        for c, (inside, without, _) in slow.items():
+            by_size = inside > SIZE_MARGIN * without
+            assert (c in memory.fallback_classes_.tolist()) == by_size
+            assert by_size == any(f"class {c} ({inside} set entries through the gate"
+                                  in text for text in messages)
+        chunks = [(p[i : i + 700], y[i : i + 700]) for i in range(0, 3000, 700)]
+        streamed, stream_messages = fit_quietly(
+            lambda chunks=chunks: fit_streaming(HierarchicalConformalClassifier(**FALLBACK),
+                                                chunks))
+        assert streamed.to_json() == memory.to_json()
+        assert stream_messages == messages
+
+
+def test_size_decisions_at_a_tie_keep_the_gate():
+    # Gated entries exactly SIZE_MARGIN x the CCCP entries are not "larger": the class keeps
+    # its gate, whichever way the entries were counted (the size stage or the semantic pass).
+    from types import SimpleNamespace
+
+    from hcp.calibration import N_CODES
+    from hcp.hierarchical._size import _SizeCounts, _SizeStage
+
+    assert SIZE_MARGIN * 4 == 5  # 5 entries against 4 is a tie
+    model = SimpleNamespace(n_classes_=3, background_=np.array([True, False, False]))
+    cccp = np.array([np.nan, 0.8, 0.8])
+    gated = np.array([np.nan, 0.5, 0.5])
+    counts = _SizeCounts(model, cccp)
+    tally = np.zeros(counts.tally_size, dtype=np.int64)
+    tally[:2] = [4, 4]  # CCCP entries of classes 1 and 2
+    codes = tally[2:-1].reshape(3, N_CODES)
+    floor_bit = int(np.float16(0.5).view(np.uint16))  # 1 - 0.5 <= 0.5: the gated floor
+    codes[1, floor_bit] = 5  # a tie: keeps the gate
+    codes[2, floor_bit] = 5
+    codes[2, floor_bit - 1] = 9  # below the floor: not a set entry
+    codes[2, floor_bit + 3] = 1  # 6 entries > 5: falls back
+    candidates = np.array([1, 2])
+    switched, entries = counts.decide(candidates, gated, cccp, tally)
+    assert switched.tolist() == [2] and entries == {2: (6, 4)}
+
+    stage = _SizeStage.__new__(_SizeStage)
+    stage.model, stage.known_gated = model, None
+    stage.classes, stage.cccp = candidates, cccp[candidates]
+    stage.fallback = np.full(3, np.nan)
+    out = stage.finish(None, None, np.array([0, 5, 6, 0, 4, 4]))
+    assert out["fallback_classes_"].tolist() == [2] and stage.entries == {2: (6, 4)}

@@ -157,3 +157,16 @@ def test_check_values_accept_and_refuse_what_the_gathered_rows_do(seed, n_classe
         assert got == expected or near_edge.any()
     else:
         assert got == expected  # a refusal is always worded by the gathered rows' check
+
+
+def test_take_rows_keeps_each_layout_and_equals_fancy_indexing():
+    from hcp._plane_rows import take_rows
+
+    rows = np.random.default_rng(0).random((50, 6)).astype(np.float16)
+    index = np.array([7, 0, 49, 7, 13])
+    for layout in (rows, np.asfortranarray(rows), rows[:, ::2]):
+        taken = take_rows(layout, index)
+        np.testing.assert_array_equal(taken, layout[index])
+        # the gathered rows of class planes stay F-ordered (each column contiguous)
+        assert taken.flags.f_contiguous == (layout.flags.f_contiguous
+                                            and not layout.flags.c_contiguous)

@@ -148,3 +148,27 @@ def test_weights_json_without_the_architecture_fields_reads_as_the_dense_network
     assert (config.queries, config.proposal_radius, config.position_channels,
             config.head_levels) == ("dense", 1, True, 2)
     assert config.queries in QUERY_MODES
+
+
+def test_voxels_without_a_proposal_see_the_mask_token_and_the_others_the_image():
+    # The head's feature channels: the mask token where no proposal reaches, the sampled image
+    # features (those of the dense network with the same weights) where one does.
+    net, dense = _net(queries="depth", proposal_radius=1), _net()
+    with torch.no_grad():
+        net.mask_token.copy_(torch.linspace(-1.0, 1.0, net.mask_token.numel()))
+    seen = {}
+    for name, model in (("depth", net), ("dense", dense)):
+        model.head.register_forward_pre_hook(
+            lambda module, args, name=name: seen.__setitem__(name, args[0]))
+    inputs = _inputs(5)
+    with torch.no_grad():
+        net(*inputs)
+        dense(*inputs)
+    channels = slice(1, 1 + net.mask_token.numel())
+    proposed = net.query_mask(inputs[1])[:, 0] == 1  # (B, X, Y, Z): a binary grid's 0 / 1
+    assert 0 < int(proposed.sum()) < proposed.numel()
+    features = seen["depth"][:, channels].movedim(1, -1)  # (B, X, Y, Z, C)
+    image_features = seen["dense"][:, channels].movedim(1, -1)
+    assert torch.equal(features[~proposed],
+                       net.mask_token.detach().expand(int((~proposed).sum()), -1))
+    assert torch.equal(features[proposed], image_features[proposed])

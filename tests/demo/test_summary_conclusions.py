@@ -1,5 +1,6 @@
 """The report summary's verdict on HCP against CCCP, from the headroom and the paired change."""
 
+import numpy as np
 import pytest
 
 pytest.importorskip("torch")
@@ -49,3 +50,40 @@ def test_reference_profile_is_stored_per_metric():
     assert {m: e["inside"] for m, e in profile.items()} == {
         "IoU": False, "mIoU": False, "Precision": True, "Recall": True}
     assert profile["IoU"] == {"value": 60.0, "target": 44.0, "tolerance": 8.0, "inside": False}
+
+
+def test_headroom_of_exactly_the_small_share_is_not_near_zero():
+    # SMALL_HEADROOM is the first share that is not "near zero" (below it: nothing to remove).
+    from hcp.demo.tables import SMALL_HEADROOM
+
+    text = _conclusion("net", _record(NOISY_EQUAL, SMALL_HEADROOM))
+    assert f"although {100 * SMALL_HEADROOM:.1f} % of CCCP's set entries" in text
+    assert "almost none" not in text
+    below = _conclusion("net", _record(NOISY_EQUAL, SMALL_HEADROOM - 1e-9))
+    assert "almost none" in below and "although" not in below
+
+
+def test_an_equal_verdict_keeps_the_sign_of_the_change():
+    # Inside the spread the change is reported signed (a slight decrease reads as one);
+    # beyond it the verdict's word carries the direction and the number is its size.
+    from hcp.demo.tables import paired_change
+
+    slightly_smaller = [0.395, 0.405, 0.385, 0.40, 0.415]  # -1.0 % to -0.5 %, inside the spread
+    record = _record(slightly_smaller, 0.004)
+    change, std, _ = paired_change(record["table2"], "base/HCP", "base/CCCP")
+    assert change < 0
+    text = _conclusion("net", record)
+    assert "within the split spread" in text
+    assert f"AvgSize change {change:+.2f} ± {std:.2f} %" in text
+    smaller = _record(SMALLER, 0.12)
+    change, std, _ = paired_change(smaller["table2"], "base/HCP", "base/CCCP")
+    assert f"{-change:+.2f} ± {std:.2f}" in _conclusion("net", smaller)
+
+
+def test_a_metric_on_the_edge_of_its_band_is_inside():
+    # |value - target| <= tolerance: the band's edges belong to it (IoU 44 ± 8, mIoU 13 ± 6).
+    table1 = {"base": {"IoU": 52.0, "mIoU": 7.0, "Precision": 62.0, "Recall": 60.0}}
+    profile = reference_profile("voxformer-like", table1)
+    assert profile["IoU"]["inside"] and profile["mIoU"]["inside"]
+    table1["base"]["IoU"] = float(np.nextafter(52.0, np.inf))
+    assert not reference_profile("voxformer-like", table1)["IoU"]["inside"]
