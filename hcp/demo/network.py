@@ -159,7 +159,7 @@ class OccupancyNetwork(nn.Module):
             # The learned feature of a voxel no depth proposal reaches (VoxFormer's mask token).
             self.mask_token = nn.Parameter(torch.zeros(feature_channels))
         # occupancy grid (1) + sampled features + position (2)
-        if head_levels not in (0, 1, 2):
+        if isinstance(head_levels, bool) or head_levels not in (0, 1, 2):
             raise ValueError(f"head_levels: expected 0, 1 or 2, got {head_levels!r}")
         self.head = _Head3D(1 + feature_channels + 2 * self.position_channels, hidden_channels,
                             n_classes, levels=head_levels)

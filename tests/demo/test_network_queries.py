@@ -133,7 +133,10 @@ def test_train_config_rejects_bad_architecture_settings(change, message):
 
 @pytest.mark.parametrize("change, message", [
     ({"queries": "all"}, "queries"), ({"proposal_radius": -2}, "proposal_radius"),
-    ({"head_levels": 5}, "head_levels"),
+    ({"proposal_radius": True}, "proposal_radius"), ({"proposal_radius": 1.5},
+                                                      "proposal_radius"),
+    ({"head_levels": 5}, "head_levels"), ({"head_levels": 3}, "head_levels"),
+    ({"head_levels": -1}, "head_levels"), ({"head_levels": True}, "head_levels"),
 ])
 def test_network_rejects_bad_architecture_settings(change, message):
     with pytest.raises(ValueError, match=message):
