@@ -671,6 +671,22 @@ def test_each_worker_process_is_checked_once(monkeypatch):
     assert cluster.asked[2:] == [["tcp://d:1"], ["tcp://d:1"]]
 
 
+def test_workers_without_a_local_directory_are_asked_every_time(monkeypatch):
+    # Without every worker's local directory a restarted process cannot be told from the one
+    # checked before at its address: every worker is asked on every call, none remembered.
+    from hcp.occ import _dask_passes
+
+    monkeypatch.setattr(_dask_passes, "_CHECKED_WORKERS", set())
+    cluster = _FakeCluster({"tcp://a:1": "/scratch/worker-a", "tcp://b:1": None}, {})
+    _dask_passes.check_workers(cluster)
+    _dask_passes.check_workers(cluster)
+    assert cluster.asked == [["tcp://a:1", "tcp://b:1"]] * 2
+    assert not _dask_passes._CHECKED_WORKERS
+    cluster.versions["tcp://b:1"] = "0.0.0rc9"  # b restarted with another hcp: refused
+    with pytest.raises(RuntimeError, match=r"other hcp versions .*tcp://b:1.*0\.0\.0rc9"):
+        _dask_passes.check_workers(cluster)
+
+
 def test_a_memory_mapped_scan_rewritten_between_passes_is_refused(client, tmp_path,
                                                                    monkeypatch):
     # The workers fingerprint a memory-mapped scan by its file's size and times, not its
