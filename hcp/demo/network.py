@@ -143,7 +143,10 @@ class OccupancyNetwork(nn.Module):
         self.pss = bool(pss)
         self.queries = queries
         self.proposal_radius = int(proposal_radius)
-        self.position_channels = bool(position_channels)
+        if not isinstance(position_channels, bool):
+            raise ValueError(f"position_channels: expected True or False, got "
+                             f"{position_channels!r}")
+        self.position_channels = position_channels
         self.grid_shape = projection.grid_shape
         self.register_buffer("sample_grid", projection.sample_grid, persistent=False)
         self.register_buffer("in_view", projection.in_view.to(torch.float32), persistent=False)

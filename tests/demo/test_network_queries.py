@@ -133,6 +133,7 @@ def test_train_config_rejects_bad_architecture_settings(change, message):
 
 @pytest.mark.parametrize("change, message", [
     ({"queries": "all"}, "queries"), ({"proposal_radius": -2}, "proposal_radius"),
+    ({"position_channels": 1}, "position_channels"),
     ({"proposal_radius": True}, "proposal_radius"), ({"proposal_radius": 1.5},
                                                       "proposal_radius"),
     ({"head_levels": 5}, "head_levels"), ({"head_levels": 3}, "head_levels"),
