@@ -189,7 +189,7 @@ def fit_dask(estimator: Any, probs: Any, labels: Any = None, valid: Any = None, 
     workers validate and score their blocks and return mergeable partials (counts, sparse
     histograms, HCP's rare-class scores), summed as they arrive. The passes are those of
     :func:`hcp.streaming.fit_streaming`: float16 data is read once for SCP and CCCP (LAC
-    score) and twice for HCP, float32 twice and three times. Given scans
+    score) and twice for HCP, float32 twice and four times. Given scans
     (:func:`scan_arrays`, :func:`folder_arrays`), a worker loads each of its scans and runs
     :func:`hcp.occ.fit_stream`'s pass on it; given rows, it scores its row blocks. Memory per
     worker is one block plus a ``n_groups x 65536`` histogram; the driver holds the merged
