@@ -14,8 +14,8 @@ import pandas as pd  # noqa: E402
 from hcp.occ.synthetic import CLASS_COLORS, CLASS_NAMES  # noqa: E402
 from hcp.tradeoff import plot_geometric_tradeoff  # noqa: E402
 
-__all__ = ["bird_eye", "plot_tradeoff", "plot_occupied_alpha", "plot_scale_sweep", "plot_scene",
-           "plot_training"]
+__all__ = ["bird_eye", "plot_tradeoff", "plot_occupied_alpha", "relative_limits",
+           "plot_scale_sweep", "plot_scene", "plot_training"]
 
 _UNSEEN_GREY = 0.5  # never observed along the drive (label 255): not scored
 _HIDDEN_GREY = 0.82  # labelled, but hidden from the input frame's camera: scored
@@ -118,6 +118,25 @@ def plot_tradeoff(table: pd.DataFrame, no_cp: dict, targets, path: Path,
     plt.close(fig)
 
 
+def relative_limits(values, reference: float, least: float = 0.05) -> tuple[float, float]:
+    """Axis limits holding ``values`` and at least ``reference`` ± ``least`` (relative).
+
+    A curve that moves by 1 % then looks like 1 %, not like the whole height of the panel.
+
+    Examples
+    --------
+    >>> [round(v, 4) for v in relative_limits([0.410, 0.4155], 0.415)]
+    [0.3922, 0.4378]
+    >>> [round(v, 3) for v in relative_limits([0.2, 0.5], 0.4)]
+    [0.185, 0.515]
+    """
+    values = np.asarray(values, dtype=np.float64)
+    low = min(float(values.min()), reference * (1 - least))
+    high = max(float(values.max()), reference * (1 + least))
+    pad = 0.05 * (high - low)
+    return low - pad, high + pad
+
+
 def plot_occupied_alpha(sweep: pd.DataFrame, base_results, rule, path: Path) -> None:
     """HCP's α_o trade-off: set size, coverage gap and achieved recall against target recall.
 
@@ -132,7 +151,9 @@ def plot_occupied_alpha(sweep: pd.DataFrame, base_results, rule, path: Path) -> 
     axes[0].plot(x, sweep["AvgSize"], marker="o", color=hcp_color, label="HCP AvgSize")
     if cccp is not None:
         axes[0].axhline(cccp.avgsize, color=cccp_color, linestyle="--", label="CCCP AvgSize")
-    axes[0].set_title("set size (lower is better)")
+    reference = cccp.avgsize if cccp is not None else float(np.median(sweep["AvgSize"]))
+    axes[0].set_ylim(*relative_limits(sweep["AvgSize"], reference))
+    axes[0].set_title("set size (lower is better; axis at least ±5 % of CCCP's)")
     axes[0].set_ylabel("AvgSize (classes per voxel)")
     share_axis = axes[0].twinx()
     share_axis.plot(x, 100 * sweep["flagged"], marker="s", color=share_color, linestyle="-.",
